@@ -1,0 +1,282 @@
+"""One typed, frozen configuration object, loaded from a YAML profile plus `key=value` overrides.
+
+A flow is called as `python flows/X.py [profile=laptop] [data_root=DIR] [section.key=value ...]`.
+Every key, its default and its meaning comes from the dataclasses below (`--help` prints them), and
+every value is checked (type, range, allowed choices) before any work starts.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+CONF_DIR = Path(__file__).resolve().parent
+PROFILES = ("laptop", "paper")
+DATASET_NAMES = (
+    "test", "train",
+    "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4",
+    "transfer3", "transfer5",
+)
+
+
+class ConfigError(ValueError):
+    """A bad key or value; the message names the key and what is allowed."""
+
+
+def _f(default, help, *, min=None, max=None, choices=None, min_exclusive=False):
+    meta = {"help": help, "min": min, "max": max, "choices": choices, "min_exclusive": min_exclusive}
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for sequence defaults (frozen config)")
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class RayConf:
+    address: str = _f("", "Ray cluster to join: '' starts a local Ray (or uses RAY_ADDRESS), 'auto' joins a running cluster")
+    num_cpus: int = _f(0, "CPUs for a local Ray; 0 = all cores", min=0)
+
+
+@dataclass(frozen=True)
+class WorldConf:
+    block_size: float = _f(1.0, "side of each cubic block, metres", min=0.0, min_exclusive=True)
+    density: float = _f(500.0, "block density, kg/m^3", min=0.0, min_exclusive=True)
+    offset_sd4: float = _f(0.29, "sd (m) of each block's horizontal offset from the block below, 4-block towers "
+                           "(the paper's value); other tower sizes use the sd that makes half stable, computed",
+                           min=0.0, min_exclusive=True)
+
+
+@dataclass(frozen=True)
+class RenderConf:
+    image_size: int = _f(256, "stimulus image side, pixels", min=16, max=1024)
+    view_size: int = _f(128, "side of the IPE's three fixed views, pixels", min=16, max=1024)
+    fov_deg: float = _f(32.0, "vertical field of view of the camera, degrees", min=5.0, max=120.0)
+    cam_r_mean: float = _f(11.0, "camera distance from the tower axis, mean (m)", min=0.0, min_exclusive=True)
+    cam_r_sd: float = _f(0.3, "camera distance, sd (m)", min=0.0)
+    cam_z_mean: float = _f(3.0, "camera height, mean (m)", min=0.0)
+    cam_z_sd: float = _f(0.01, "camera height, sd (m)", min=0.0)
+    target_sd: float = _f(0.2, "noise (sd, m, per axis) added to the tower centre the camera aims at", min=0.0)
+    roll_sd_deg: float = _f(2.0, "camera roll about its line of sight, sd (degrees)", min=0.0)
+    view_step_deg: float = _f(45.0, "angle between the IPE's three fixed viewpoints, degrees", min=0.0, max=120.0)
+    shadows: bool = _f(False, "render shadows (about 3x the rendering time)")
+
+
+@dataclass(frozen=True)
+class StimuliConf:
+    datasets: tuple = _f(DATASET_NAMES, "datasets make_stimuli writes", choices=DATASET_NAMES)
+    n_test: int = _f(1000, "Experiment 1 test set: 4-block towers, exactly half stable", min=2)
+    n_train: int = _f(200_000, "training pool: 4-block towers, natural stable fraction", min=1)
+    n_boundary: int = _f(100, "towers per boundary set (stable, visual instability 1..4)", min=1)
+    n_transfer: int = _f(200, "towers per transfer set (3 and 5 blocks), exactly half stable", min=2)
+    chunk_size: int = _f(1000, "scenes per Ray task and per Parquet shard", min=1)
+
+
+@dataclass(frozen=True)
+class PhysicsConf:
+    friction: float = _f(0.2, "friction coefficient of blocks and ground", min=0.0)
+    restitution: float = _f(0.2, "bounce (restitution) coefficient", min=0.0, max=1.0)
+    gravity: float = _f(9.81, "gravity, m/s^2 downwards", min=0.0)
+    dt: float = _f(0.01, "simulation step, s", min=0.0, min_exclusive=True)
+    duration: float = _f(2.0, "simulated time per run, s", min=0.0, min_exclusive=True)
+    force_duration: float = _f(1.0, "the perturbation force acts during this first part of the run, s", min=0.0)
+    force_hz: float = _f(50.0, "rate at which the force direction is redrawn, Hz", min=0.0, min_exclusive=True)
+    force_scale: float = _f(1.0, "Newtons per unit of phi: 1 = the paper read literally; flows/calibrate.py fits it",
+                            min=0.0)
+    force_per_block: bool = _f(True, "Experiment 4: scale the force by (number of blocks / 4)")
+    fall_threshold: float = _f(0.2, "a run is a fall if the top block's height changed by more than this, m", min=0.0)
+    move_threshold: float = _f(0.1, "a block moved if its centre travelled more than this, m (graded response)", min=0.0)
+    n_runs: int = _f(20, "noisy simulations per scene and (sigma, phi)", min=1)
+    early_stop: bool = _f(True, "end a run once its outcome is decided (after the force period)")
+
+
+@dataclass(frozen=True)
+class GridConf:
+    sigma: tuple = _f((0.0, 0.05, 0.1, 0.15, 0.2), "position noise levels sigma, m", min=0.0)
+    phi: tuple = _f((0.0, 35.0, 40.0, 45.0, 50.0), "perturbation force levels phi (times physics.force_scale N)",
+                    min=0.0)
+    chosen_sigma: float = _f(0.1, "the paper's chosen sigma for Experiments 2-4", min=0.0)
+    chosen_phi: float = _f(40.0, "the paper's chosen phi for Experiments 2-4", min=0.0)
+
+
+@dataclass(frozen=True)
+class VisionConf:
+    steps: int = _f(5000, "Metropolis-Hastings steps per scene", min=1)
+    burn_in: int = _f(1000, "steps discarded before samples are kept", min=0)
+    thin: int = _f(50, "keep every thin-th sample after burn-in", min=1)
+    resolution: int = _f(64, "working resolution of the block masks, pixels", min=8, max=512)
+    blur_sigma: float = _f(2.0, "width of the Gaussian blur on observed and rendered masks, pixels", min=0.0)
+    min_blocks: int = _f(2, "fewest blocks a hypothesis may have", min=1)
+    max_blocks: int = _f(6, "most blocks a hypothesis may have", min=1)
+
+
+@dataclass(frozen=True)
+class Config:
+    profile: str = _f("laptop", "profile the defaults came from", choices=PROFILES)
+    data_root: str = _f("data", "folder holding stimuli, predictions and reports")
+    seed: int = _f(2016, "root seed: every random draw derives from it and stable identifiers", min=0)
+    ray: RayConf = field(default_factory=RayConf, metadata={"help": "Ray"})
+    world: WorldConf = field(default_factory=WorldConf, metadata={"help": "blocks world"})
+    render: RenderConf = field(default_factory=RenderConf, metadata={"help": "rendering"})
+    stimuli: StimuliConf = field(default_factory=StimuliConf, metadata={"help": "stimulus datasets"})
+    physics: PhysicsConf = field(default_factory=PhysicsConf, metadata={"help": "IPE noisy simulation"})
+    grid: GridConf = field(default_factory=GridConf, metadata={"help": "sigma x phi grid"})
+    vision: VisionConf = field(default_factory=VisionConf, metadata={"help": "IPE Bayesian vision"})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def digest(self, *sections: str) -> str:
+        """Short stable digest of the named sections (all when none): names what an output depends on."""
+        d = self.to_dict()
+        part = {k: d[k] for k in sections} if sections else d
+        return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:12]
+
+
+# ---------------------------------------------------------------- loading and checking
+
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _check_scalar(key: str, value, typ, meta: dict):
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+    elif typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        value = float(value)
+    elif typ is str:
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        value = str(value)
+    lo, hi = meta.get("min"), meta.get("max")
+    if lo is not None and (value < lo or (meta.get("min_exclusive") and value == lo)):
+        op = ">" if meta.get("min_exclusive") else ">="
+        raise ConfigError(f"{key}: must be {op} {lo}" + (f" and <= {hi}" if hi is not None else "") + f", got {value!r}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{key}: must be <= {hi}" + (f" and >= {lo}" if lo is not None else "") + f", got {value!r}")
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{key}: {value!r} is not allowed; choose from {', '.join(map(str, choices))}")
+    return value
+
+
+def _element_type(default: tuple):
+    if default and all(isinstance(v, str) for v in default):
+        return str
+    return float
+
+
+def _build(cls, data: dict, prefix: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping of keys, got {data!r}")
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"unknown key {prefix}{unknown[0]}; keys here: {', '.join(prefix + k for k in fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        f, typ, key = fields[name], hints[name], prefix + name
+        if dataclasses.is_dataclass(typ):
+            kwargs[name] = _build(typ, value, key + ".")
+        elif typ is tuple:
+            if not isinstance(value, (list, tuple)):
+                value = [value]
+            elem = _element_type(f.default)
+            kwargs[name] = tuple(_check_scalar(f"{key}[{i}]", v, elem, f.metadata) for i, v in enumerate(value))
+        else:
+            kwargs[name] = _check_scalar(key, value, typ, f.metadata)
+    return cls(**kwargs)
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def parse_overrides(args: list[str]) -> dict:
+    """`a.b=1 c=[x,y]` -> nested dict; values are read as YAML scalars or flow lists."""
+    tree: dict = {}
+    for arg in args:
+        if "=" not in arg:
+            raise ConfigError(f"argument {arg!r}: expected key=value (see --help)")
+        key, raw = arg.split("=", 1)
+        if not key:
+            raise ConfigError(f"argument {arg!r}: empty key")
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{key}: cannot read value {raw!r} ({e.problem})") from None
+        node = tree
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{key}: {p} is a value, not a section")
+        node[leaf] = value
+    return tree
+
+
+def _validate(cfg: Config) -> Config:
+    v = cfg.vision
+    if v.min_blocks > v.max_blocks:
+        raise ConfigError(f"vision.min_blocks ({v.min_blocks}) must be <= vision.max_blocks ({v.max_blocks})")
+    if v.burn_in >= v.steps:
+        raise ConfigError(f"vision.burn_in ({v.burn_in}) must be < vision.steps ({v.steps})")
+    if cfg.physics.force_duration > cfg.physics.duration:
+        raise ConfigError("physics.force_duration must be <= physics.duration")
+    if cfg.stimuli.n_test % 2 or cfg.stimuli.n_transfer % 2:
+        raise ConfigError("stimuli.n_test and stimuli.n_transfer must be even (test sets are exactly balanced)")
+    if not cfg.grid.sigma or not cfg.grid.phi:
+        raise ConfigError("grid.sigma and grid.phi need at least one value each")
+    return cfg
+
+
+def load_config(profile: str = "laptop", overrides: dict | list[str] | None = None) -> Config:
+    """The profile's YAML merged with overrides (a nested dict or `key=value` strings), checked."""
+    if profile not in PROFILES:
+        raise ConfigError(f"profile: {profile!r} is not a profile; choose from {', '.join(PROFILES)}")
+    data = yaml.safe_load((CONF_DIR / f"{profile}.yaml").read_text()) or {}
+    if isinstance(overrides, list):
+        overrides = parse_overrides(overrides)
+    data = _merge(data, overrides or {})
+    data["profile"] = profile
+    return _validate(_build(Config, data, ""))
+
+
+def config_from_argv(argv: list[str]) -> Config:
+    """Reads `profile=` first (it picks the defaults), then applies every other override."""
+    tree = parse_overrides(argv)
+    profile = tree.pop("profile", "laptop")
+    return load_config(str(profile), tree)
+
+
+def help_text(profile: str = "laptop") -> str:
+    cfg = load_config(profile)
+    lines = [f"keys (defaults from profile={profile}; override with key=value, lists as [a,b]):"]
+
+    def walk(obj, prefix):
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                lines.append(f"  [{prefix}{f.name}] {f.metadata.get('help', '')}")
+                walk(value, prefix + f.name + ".")
+            else:
+                shown = json.dumps(list(value) if isinstance(value, tuple) else value)
+                extra = f" (one of: {', '.join(map(str, f.metadata['choices']))})" if f.metadata.get("choices") else ""
+                lines.append(f"  {prefix}{f.name} = {shown}\n      {f.metadata.get('help', '')}{extra}")
+
+    walk(cfg, "")
+    return "\n".join(lines)

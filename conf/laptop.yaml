@@ -1,0 +1,14 @@
+# The default: the same code paths as the paper profile, smaller numbers, minutes on two cores.
+stimuli:
+  n_test: 100
+  n_train: 2000
+  n_boundary: 20
+  n_transfer: 40
+  chunk_size: 250
+physics:
+  n_runs: 20
+vision:
+  steps: 5000
+grid:
+  sigma: [0.0, 0.05, 0.1, 0.15, 0.2]
+  phi: [0, 35, 40, 45, 50]

@@ -1,0 +1,60 @@
+"""Files under the data root, written so that a killed run never leaves a file a later run would trust.
+
+Every file is written to a temporary name in the same folder and renamed into place (atomic on POSIX),
+so a file that exists under its final name is complete.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+
+def _atomic(path: Path, write) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_parquet(table: pa.Table, path: Path) -> Path:
+    return _atomic(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+
+
+def write_json(obj, path: Path) -> Path:
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=True)
+            f.flush()
+            os.fsync(f.fileno())
+    return _atomic(path, write)
+
+
+def write_text(text: str, path: Path) -> Path:
+    return _atomic(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def write_bytes(data: bytes, path: Path) -> Path:
+    return _atomic(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def read_json(path: Path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def remove_temporaries(folder: Path) -> None:
+    """Leftovers of a killed write: never trusted, safe to delete."""
+    for p in Path(folder).glob(".*.tmp"):
+        p.unlink(missing_ok=True)
