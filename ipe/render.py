@@ -8,6 +8,8 @@ to 19.5 ms and shadows to 42 ms, so both are left out (shadows stay an option).
 from __future__ import annotations
 
 import io
+import struct
+import zlib
 
 import numpy as np
 import pybullet as pb
@@ -82,9 +84,19 @@ class TowerRenderer:
 
 
 def encode_png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG", compress_level=1)  # level 1: ~3x faster, ~10% larger
-    return buf.getvalue()
+    """A standard 8-bit RGB PNG: no row filter, zlib level 1.
+
+    Flat-shaded renders compress to ~3 kB like this in 0.8 ms, against 1.3 ms for Pillow's fastest
+    setting (measured on 256 px stimuli), which matters beside a 13 ms render."""
+    h, w, _ = rgb.shape
+    rows = np.concatenate([np.zeros((h, 1), np.uint8), np.ascontiguousarray(rgb, np.uint8).reshape(h, w * 3)], 1)
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8 bits, truecolour, no interlace
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows.tobytes(), 1))
+            + chunk(b"IEND", b""))
 
 
 def decode_png(data: bytes) -> np.ndarray:

@@ -61,7 +61,7 @@ def balanced_offset_sd(n_blocks: int, n_towers: int = 200_000, seed: int = 0) ->
         return float(is_stable(cum[:, 0] * sd, cum[:, 1] * sd).mean())
 
     lo, hi = 0.01, 2.0  # stable fraction is ~1 at lo and ~0 at hi
-    for _ in range(40):
+    for _ in range(20):  # (2.0 - 0.01) / 2^20: far below the 4 decimals kept
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if stable_fraction(mid) > 0.5 else (lo, mid)
     return round(0.5 * (lo + hi), 4)

@@ -1,0 +1,32 @@
+"""Render every stimulus dataset the profile names to Parquet under DATA_ROOT/stimuli/<dataset>/.
+
+Usage:
+    python flows/make_stimuli.py                                  # laptop profile, ./data
+    python flows/make_stimuli.py profile=paper data_root=/shared/data ray.address=auto
+    python flows/make_stimuli.py stimuli.datasets=[test,train] stimuli.n_train=5000
+    python flows/make_stimuli.py --help                           # every key, default and meaning
+
+Datasets: test (Experiment 1), train (CNN pool), boundary_vi1..4 (Experiment 3), transfer3/5
+(Experiment 4). A rerun reuses every finished shard; a killed run resumes where it stopped.
+"""
+import sys
+import time
+
+from conf.cli import parse_cli
+from tasks.runtime import init_ray
+from tasks.stimuli import dataset_dir, ensure_datasets
+
+
+def main(argv=None):
+    cfg = parse_cli(argv, __doc__)
+    init_ray(cfg.ray)
+    t0 = time.perf_counter()
+    manifests = ensure_datasets(cfg)
+    for name, m in manifests.items():
+        print(f"{name:14s} {m['n_scenes']:7d} scenes  {dataset_dir(cfg, name)}")
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return manifests
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,210 @@
+"""Stimulus datasets in Parquet: rendering fanned out over Ray tasks, one shard per chunk of scenes.
+
+Layout: DATA_ROOT/stimuli/<dataset>/_manifest.json and part-<start>-<stop>.parquet. The manifest holds
+the digest of everything the pixels depend on (seed, world, rendering, chunking, the dataset's
+spec); it is written before the first shard and marked complete after the last. A rerun with the
+same digest reuses every shard already there (each shard is renamed into place only once whole), so
+a killed run only renders what is missing; a different digest is refused, never mixed in.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import ray
+from tqdm import tqdm
+
+from conf import Config, ConfigError
+from ipe.camera import Camera, CameraDistribution, fixed_views
+from ipe.render import TowerRenderer, encode_png
+from ipe.scenes import DatasetSpec, experiment_specs, make_scene
+from tasks import store
+
+SCHEMA_VERSION = 1
+CAMERA_COLUMNS = ("cam_r", "cam_theta", "cam_z", "cam_target_x", "cam_target_y", "cam_target_z",
+                  "cam_roll_deg", "cam_fov_deg")
+VIEW_COLUMNS = ("view0_png", "view1_png", "view2_png")
+SCHEMA = pa.schema(
+    [("scene_id", pa.string()), ("dataset", pa.string()), ("scene_index", pa.int32()), ("n_blocks", pa.int8()),
+     ("block_x", pa.list_(pa.float64())), ("block_y", pa.list_(pa.float64())), ("stable", pa.bool_()),
+     ("visual_instability", pa.float64())]
+    + [(c, pa.float64()) for c in CAMERA_COLUMNS]
+    + [("image_png", pa.binary())] + [(c, pa.binary()) for c in VIEW_COLUMNS])
+
+
+class StaleDatasetError(ConfigError):
+    """The folder holds a dataset made with another configuration."""
+
+
+def dataset_specs(cfg: Config) -> dict[str, DatasetSpec]:
+    s = cfg.stimuli
+    return experiment_specs(s.n_test, s.n_train, s.n_boundary, s.n_transfer)
+
+
+def camera_distribution(cfg: Config) -> CameraDistribution:
+    r = cfg.render
+    return CameraDistribution(r.cam_r_mean, r.cam_r_sd, r.cam_z_mean, r.cam_z_sd, r.target_sd, r.roll_sd_deg, r.fov_deg)
+
+
+def dataset_dir(cfg: Config, name: str) -> Path:
+    return Path(cfg.data_root) / "stimuli" / name
+
+
+def dataset_digest(cfg: Config, spec: DatasetSpec) -> str:
+    """What the pixels of a scene depend on; the number of scenes is left out, so a set can grow."""
+    recipe = {"schema": SCHEMA_VERSION, "seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
+              "render": dataclasses.asdict(cfg.render), "chunk_size": cfg.stimuli.chunk_size,
+              "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
+    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def shard_ranges(n_scenes: int, chunk_size: int) -> list[tuple[int, int]]:
+    return [(a, min(a + chunk_size, n_scenes)) for a in range(0, n_scenes, chunk_size)]
+
+
+def shard_name(start: int, stop: int) -> str:
+    return f"part-{start:07d}-{stop:07d}.parquet"
+
+
+# ------------------------------------------------------------------ the work of one task
+
+_RENDERERS: dict = {}
+
+
+def _renderer(size: float, shadows: bool) -> TowerRenderer:
+    """One pybullet client per worker process, made inside the task and kept for its later tasks."""
+    key = (size, shadows)
+    if key not in _RENDERERS:
+        _RENDERERS[key] = TowerRenderer(size, shadows)
+    return _RENDERERS[key]
+
+
+def render_scenes(spec: DatasetSpec, start: int, stop: int, cfg: Config) -> pa.Table:
+    """Scenes start..stop-1 of a dataset: geometry, ground truth, camera, the stimulus and (test sets)
+    the IPE's three fixed views, as one Arrow table."""
+    size, r = cfg.world.block_size, cfg.render
+    renderer = _renderer(size, r.shadows)
+    cams = camera_distribution(cfg)
+    views = fixed_views(r.view_step_deg, cams) if spec.with_views else []
+    rows = []
+    for i in range(start, stop):
+        scene = make_scene(spec, i, cfg.seed, cams, cfg.world.offset_sd4, size)
+        bx, by = scene["block_x"], scene["block_y"]
+        scene["image_png"] = encode_png(renderer.render(bx, by, Camera.from_record(scene), r.image_size))
+        for col, view in zip(VIEW_COLUMNS, views):
+            scene[col] = encode_png(renderer.render(bx, by, view, r.view_size))
+        rows.append(scene)
+    return pa.Table.from_pylist(rows, schema=SCHEMA)
+
+
+def write_shard(spec: DatasetSpec, start: int, stop: int, cfg: Config) -> int:
+    table = render_scenes(spec, start, stop, cfg)
+    store.write_parquet(table, dataset_dir(cfg, spec.name) / shard_name(start, stop))
+    return table.num_rows
+
+
+# Worker death is retried by Ray; the shard is only renamed into place once written whole, and the
+# same seeds give the same pixels, so a retry is harmless.
+_write_shard_task = ray.remote(num_cpus=1, max_retries=3)(write_shard)
+
+
+# ------------------------------------------------------------------ the driver side
+
+def _plan(cfg: Config, names) -> list[tuple[DatasetSpec, dict, list]]:
+    """Check every dataset's folder before any work: (spec, manifest, missing shard ranges)."""
+    specs = dataset_specs(cfg)
+    plans = []
+    for name in names:
+        if name not in specs:
+            raise ConfigError(f"stimuli.datasets: {name!r} is not a dataset; choose from {', '.join(specs)}")
+        spec, folder = specs[name], dataset_dir(cfg, name)
+        digest = dataset_digest(cfg, spec)
+        old = folder / "_manifest.json"
+        if old.exists():
+            found = store.read_json(old).get("digest")
+            if found != digest:
+                raise StaleDatasetError(
+                    f"{folder} holds dataset {name!r} made with another configuration (digest {found}, this config "
+                    f"gives {digest}); choose another data_root= or delete that folder")
+        ranges = shard_ranges(spec.n_scenes, cfg.stimuli.chunk_size)
+        missing = [(a, b) for a, b in ranges if not (folder / shard_name(a, b)).exists()]
+        manifest = {"dataset": name, "digest": digest, "schema_version": SCHEMA_VERSION, "n_scenes": spec.n_scenes,
+                    "spec": dataclasses.asdict(spec), "shards": [shard_name(a, b) for a, b in ranges],
+                    "config": {"seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
+                               "render": dataclasses.asdict(cfg.render), "chunk_size": cfg.stimuli.chunk_size}}
+        plans.append((spec, manifest, missing))
+    return plans
+
+
+def ensure_datasets(cfg: Config, names=None, progress: bool = True) -> dict[str, dict]:
+    """Make (or reuse) the named datasets (default: cfg.stimuli.datasets); returns their manifests."""
+    plans = _plan(cfg, names if names is not None else cfg.stimuli.datasets)
+    pending = {}
+    for spec, manifest, missing in plans:
+        folder = dataset_dir(cfg, spec.name)
+        if missing or not _is_complete(folder, manifest):
+            folder.mkdir(parents=True, exist_ok=True)
+            store.remove_temporaries(folder)
+            store.write_json({**manifest, "complete": False}, folder / "_manifest.json")
+        for a, b in missing:
+            pending[_write_shard_task.remote(spec, a, b, cfg)] = b - a
+    with tqdm(total=sum(pending.values()), desc="rendering stimuli", unit="scene", disable=not progress) as bar:
+        todo = list(pending)
+        while todo:
+            done, todo = ray.wait(todo, num_returns=1)
+            ray.get(done)  # re-raises a task's error here
+            bar.update(pending[done[0]])
+    out = {}
+    for spec, manifest, _ in plans:
+        folder = dataset_dir(cfg, spec.name)
+        if not _is_complete(folder, manifest):
+            store.write_json({**manifest, "complete": True}, folder / "_manifest.json")
+        out[spec.name] = {**manifest, "complete": True}
+    return out
+
+
+def _is_complete(folder: Path, manifest: dict) -> bool:
+    path = folder / "_manifest.json"
+    if not path.exists():
+        return False
+    found = store.read_json(path)
+    return bool(found.get("complete")) and found.get("shards") == manifest["shards"]
+
+
+def ensure_dataset(cfg: Config, name: str, progress: bool = True) -> dict:
+    return ensure_datasets(cfg, [name], progress)[name]
+
+
+def dataset_files(cfg: Config, name: str) -> list[Path]:
+    """The shard files of a complete dataset made with this config, in scene order."""
+    specs = dataset_specs(cfg)
+    if name not in specs:
+        raise ConfigError(f"dataset: {name!r} is not a dataset; choose from {', '.join(specs)}")
+    folder = dataset_dir(cfg, name)
+    path = folder / "_manifest.json"
+    if not path.exists():
+        raise FileNotFoundError(f"no dataset {name!r} under {folder}: run flows/make_stimuli.py first")
+    manifest = store.read_json(path)
+    digest = dataset_digest(cfg, specs[name])
+    if manifest.get("digest") != digest:
+        raise StaleDatasetError(f"{folder} was made with another configuration (digest {manifest.get('digest')}, "
+                                f"this config gives {digest})")
+    wanted = [shard_name(a, b) for a, b in shard_ranges(specs[name].n_scenes, cfg.stimuli.chunk_size)]
+    if not manifest.get("complete") or manifest.get("shards") != wanted:
+        raise FileNotFoundError(f"dataset {name!r} under {folder} is incomplete for this config: run make_stimuli")
+    return [folder / s for s in wanted]
+
+
+def read_dataset(cfg: Config, name: str, columns=None) -> pa.Table:
+    """The whole dataset as one table (columns=None: all). For the 200,000-image pool, stream the
+    shards from `dataset_files` instead."""
+    return pa.concat_tables([pq.read_table(p, columns=columns) for p in dataset_files(cfg, name)])
+
+
+def dataset_fingerprint(cfg: Config, name: str) -> str:
+    """Digest of a dataset's recipe and size: what MLflow records about an input."""
+    return f"{dataset_digest(cfg, dataset_specs(cfg)[name])}-{dataset_specs(cfg)[name].n_scenes}"

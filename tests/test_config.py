@@ -1,0 +1,64 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conf import ConfigError, config_from_argv, help_text, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_profiles_load_into_a_frozen_typed_config():
+    laptop, paper = load_config("laptop"), load_config("paper")
+    assert paper.stimuli.n_train == 200_000 and paper.stimuli.n_test == 1000
+    assert laptop.stimuli.n_train < paper.stimuli.n_train
+    assert paper.grid.sigma == (0.0, 0.05, 0.1, 0.15, 0.2) and paper.grid.phi == (0.0, 35.0, 40.0, 45.0, 50.0)
+    with pytest.raises(Exception):
+        laptop.seed = 3  # frozen
+
+
+def test_overrides_dotted_keys_and_lists():
+    cfg = config_from_argv(["profile=paper", "data_root=/tmp/x", "stimuli.n_test=20", "grid.sigma=[0,0.1]",
+                            "stimuli.datasets=[test,train]", "render.shadows=true"])
+    assert cfg.profile == "paper" and cfg.data_root == "/tmp/x"
+    assert cfg.stimuli.n_test == 20 and cfg.grid.sigma == (0.0, 0.1)
+    assert cfg.stimuli.datasets == ("test", "train") and cfg.render.shadows is True
+
+
+@pytest.mark.parametrize("arg, words", [
+    ("stimuli.n_tset=3", ["unknown key stimuli.n_tset", "stimuli.n_test"]),
+    ("nosuch=1", ["unknown key nosuch"]),
+    ("stimuli.n_test=-4", ["stimuli.n_test", ">= 2"]),
+    ("stimuli.n_test=ten", ["stimuli.n_test", "integer"]),
+    ("stimuli.n_test=2.5", ["stimuli.n_test", "integer"]),
+    ("grid.sigma=[0,-0.1]", ["grid.sigma[1]", ">= 0"]),
+    ("physics.restitution=1.5", ["physics.restitution", "<= 1"]),
+    ("stimuli.datasets=[test,tset]", ["stimuli.datasets[1]", "'tset'", "boundary_vi1"]),
+    ("profile=huge", ["profile", "laptop, paper"]),
+    ("render.shadows=maybe", ["render.shadows", "true or false"]),
+    ("stimuli.n_test=7", ["even"]),
+    ("n_test", ["key=value"]),
+])
+def test_bad_values_name_the_key_and_what_is_allowed(arg, words):
+    with pytest.raises(ConfigError) as e:
+        config_from_argv([arg])
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_help_lists_every_key_with_default():
+    text = help_text()
+    for key in ("stimuli.n_train = 2000", "world.offset_sd4 = 0.29", "physics.force_scale", "vision.steps",
+                "grid.sigma = [0.0, 0.05", "ray.address"):
+        assert key in text
+
+
+def test_flow_cli_help_and_errors_before_any_work(tmp_path):
+    py = sys.executable
+    out = subprocess.run([py, "flows/make_stimuli.py", "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0 and "Usage:" in out.stdout and "stimuli.chunk_size" in out.stdout
+    bad = subprocess.run([py, "flows/make_stimuli.py", f"data_root={tmp_path}", "stimuli.n_train=-1"],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert bad.returncode == 2 and "stimuli.n_train" in bad.stderr
+    assert not (tmp_path / "stimuli").exists()  # failed before any work

@@ -1,0 +1,100 @@
+import numpy as np
+import pytest
+
+from ipe.seeding import derive_seed, rng_for
+from ipe.world import (balanced_offset_sd, is_stable, offset_sd_for, sample_boundary_tower, sample_labelled_tower,
+                       sample_tower, support_offsets, tower_from_support_offsets, visual_instability)
+
+
+@pytest.mark.parametrize("n", [3, 4, 5])
+def test_half_of_the_towers_are_stable(n):
+    rng = rng_for("test", "stable-fraction", n)
+    sd = offset_sd_for(n)
+    stable = [is_stable(*sample_tower(rng, n, sd)) for _ in range(20_000)]
+    assert abs(np.mean(stable) - 0.5) <= 0.02
+
+
+def test_balanced_sd_recovers_the_papers_value_and_the_issue_figures():
+    assert balanced_offset_sd(4) == pytest.approx(0.29, abs=0.005)  # the paper's constant, recomputed
+    assert balanced_offset_sd(3) == pytest.approx(0.34, abs=0.01)
+    assert balanced_offset_sd(5) == pytest.approx(0.26, abs=0.01)
+    assert offset_sd_for(4) == 0.29 and offset_sd_for(3) == balanced_offset_sd(3)
+
+
+def test_offsets_are_normal_around_the_block_below():
+    rng = rng_for("test", "offsets")
+    steps = np.concatenate([np.diff(np.stack(sample_tower(rng, 4, 0.29)), axis=1).ravel() for _ in range(5000)])
+    assert abs(steps.mean()) < 0.01
+    assert steps.std() == pytest.approx(0.29, rel=0.03)
+    bx, by = sample_tower(rng, 4, 0.29)
+    assert bx[0] == 0 and by[0] == 0 and len(bx) == 4
+
+
+def test_rule_on_hand_made_towers():
+    assert is_stable([0, 0, 0, 0], [0, 0, 0, 0])
+    assert is_stable([0, 0.45], [0, 0])  # overhang inside the footprint
+    assert not is_stable([0, 0.55], [0, 0])  # centre beyond the edge
+    assert not is_stable([0, 0, 0, 0.6], [0, 0, 0, 0])  # only the top block falls
+    assert not is_stable([0, 0.3, 0.6, 0.9], [0, 0, 0, 0])  # the top three together lean past block 0
+    assert not is_stable([0, 0], [0, -0.51])  # y as well as x
+
+
+def test_rule_on_counter_balanced_towers():
+    # block 1's centre lies beyond block 0's edge, yet the tower stands: block 2 pulls the centre of
+    # mass of blocks 1-2 back over block 0.
+    assert is_stable([0, 0.7, 0.2], [0, 0, 0])  # com(1,2) = 0.45
+    assert is_stable([0, 0.6, 0.2, 0.1], [0, 0, 0, 0])  # com(1..3) = 0.3
+    assert is_stable([0, 0, 0.65, 0.25], [0, 0, 0.1, 0.1])
+    # the same overhang without the counterweight falls
+    assert not is_stable([0, 0.7], [0, 0])
+    assert not is_stable([0, 0.7, 0.9], [0, 0, 0])
+
+
+def test_visual_instability_values():
+    assert visual_instability([0, 0, 0, 0], [0, 0, 0, 0]) == 0.0
+    assert visual_instability([0, 0.3], [0, 0.4]) == pytest.approx(5.0)  # 10 x 0.5 m
+    assert visual_instability([0, 0.2, 0.0], [0, 0, 0]) == pytest.approx(2.0)  # block 1 vs block 2
+    assert visual_instability([0, 0.1, 0.1, 0.1], [0, 0, 0, 0]) == pytest.approx(1.0)
+    # batches: shape (..., n)
+    vi = visual_instability(np.array([[0, 0.1], [0, 0.2]]), np.zeros((2, 2)))
+    assert vi == pytest.approx([1.0, 2.0])
+
+
+def test_support_offsets_invert():
+    rng = rng_for("test", "invert")
+    for n in (2, 3, 5):
+        bx, by = sample_tower(rng, n, 0.3)
+        rx, ry = tower_from_support_offsets(support_offsets(bx, by))
+        np.testing.assert_allclose(rx, bx, atol=1e-12)
+        np.testing.assert_allclose(ry, by, atol=1e-12)
+
+
+@pytest.mark.parametrize("vi", [1, 2, 3, 4])
+def test_boundary_towers_are_stable_with_exact_instability(vi):
+    rng = rng_for("test", "boundary", vi)
+    for _ in range(200):
+        bx, by, _ = sample_boundary_tower(rng, 4, float(vi))
+        assert is_stable(bx, by)
+        assert visual_instability(bx, by) == pytest.approx(vi, abs=1e-9)
+    with pytest.raises(ValueError, match="instability"):
+        sample_boundary_tower(rng, 4, 6.0)
+
+
+def test_labelled_sampling_gives_the_wanted_label():
+    rng = rng_for("test", "labelled")
+    assert all(is_stable(*sample_labelled_tower(rng, 4, 0.29, True)) for _ in range(50))
+    assert not any(is_stable(*sample_labelled_tower(rng, 4, 0.29, False)) for _ in range(50))
+
+
+def test_seeds_are_stable_identifiers():
+    assert derive_seed(1, "test", 3) == derive_seed(1, "test", 3)
+    assert derive_seed(1, "test", 3) != derive_seed(1, "test", 4)
+    assert derive_seed("a", 0.1) == derive_seed("a", 0.1 + 1e-15)  # float noise is the same setting
+
+
+def test_seed_value_is_fixed_across_machines():
+    # blake2b of the identifiers, not Python's salted hash(): pinned, so any drift fails here
+    assert derive_seed(2016, "test", 0, "tower") == 5640062322374144150
+    a = rng_for(2016, "test", 0, "tower").normal(size=3)
+    b = rng_for(2016, "test", 0, "tower").normal(size=3)
+    np.testing.assert_array_equal(a, b)
