@@ -91,6 +91,8 @@ class PhysicsConf:
     move_threshold: float = _f(0.1, "a block moved if its centre travelled more than this, m (graded response)", min=0.0)
     n_runs: int = _f(20, "noisy simulations per scene and (sigma, phi)", min=1)
     early_stop: bool = _f(True, "end a run once its outcome is decided (after the force period)")
+    scenes_per_task: int = _f(25, "scenes per Ray task in the sigma x phi sweep (each task runs every cell)",
+                              min=1)
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,13 @@ class VisionConf:
 
 
 @dataclass(frozen=True)
+class TrackingConf:
+    uri: str = _f("", "MLflow tracking URI: '' = MLFLOW_TRACKING_URI if set, else sqlite:///DATA_ROOT/mlflow.db")
+    experiment: str = _f("", "MLflow experiment name: '' = the flow's name")
+    scheduled: bool = _f(False, "mark the run as a scheduled rerun (tag 'trigger=scheduled', filterable in the UI)")
+
+
+@dataclass(frozen=True)
 class Config:
     profile: str = _f("laptop", "profile the defaults came from", choices=PROFILES)
     data_root: str = _f("data", "folder holding stimuli, predictions and reports")
@@ -125,6 +134,7 @@ class Config:
     physics: PhysicsConf = field(default_factory=PhysicsConf, metadata={"help": "IPE noisy simulation"})
     grid: GridConf = field(default_factory=GridConf, metadata={"help": "sigma x phi grid"})
     vision: VisionConf = field(default_factory=VisionConf, metadata={"help": "IPE Bayesian vision"})
+    tracking: TrackingConf = field(default_factory=TrackingConf, metadata={"help": "MLflow tracking"})
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

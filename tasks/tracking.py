@@ -1,0 +1,137 @@
+"""MLflow from the driver only: one parent run per flow invocation, one child run per cell or training.
+
+Ray tasks return data and never log (SQLite breaks under concurrent writers). The experiment and the
+parent run exist before any fan-out; children point at the parent with the `mlflow.parentRunId` tag.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+from mlflow.entities import Metric, Param, RunTag
+from mlflow.tracking import MlflowClient
+
+from conf import Config
+
+ROOT = Path(__file__).resolve().parents[1]
+MAX_PARAM = 6000  # MLflow's limit on a param value's length
+
+
+def tracking_uri(cfg: Config) -> str:
+    if cfg.tracking.uri:
+        return cfg.tracking.uri
+    if os.environ.get("MLFLOW_TRACKING_URI"):
+        return os.environ["MLFLOW_TRACKING_URI"]
+    return f"sqlite:///{(Path(cfg.data_root) / 'mlflow.db').resolve()}"
+
+
+def ui_command(cfg: Config) -> str:
+    uri = tracking_uri(cfg)
+    if uri.startswith(("http://", "https://")):
+        return f"open {uri}"
+    return f"mlflow ui --backend-store-uri {uri}"
+
+
+def code_version() -> dict:
+    """The git commit of the code that ran, and whether the tree had uncommitted changes."""
+    def git(*args):
+        try:
+            return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+    commit = git("rev-parse", "HEAD")
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no")) if commit else False
+    return {"git_commit": commit or "unknown", "git_dirty": str(dirty).lower()}
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def _params(d: dict) -> list[Param]:
+    return [Param(k, str(v)[:MAX_PARAM]) for k, v in flatten(d).items()]
+
+
+def _metrics(d: dict, step: int = 0) -> list[Metric]:
+    now = int(time.time() * 1000)
+    return [Metric(k, float(v), now, step) for k, v in d.items() if v is not None]
+
+
+class FlowRun:
+    """The parent run of one flow invocation. Use as a context manager; it ends FINISHED or FAILED."""
+
+    def __init__(self, cfg: Config, flow: str, tags: dict | None = None):
+        self.cfg, self.flow = cfg, flow
+        self.client = MlflowClient(tracking_uri(cfg))
+        name = cfg.tracking.experiment or flow
+        exp = self.client.get_experiment_by_name(name)
+        if exp is None:
+            artifacts = None
+            if not tracking_uri(cfg).startswith(("http://", "https://")):
+                artifacts = (Path(cfg.data_root) / "mlartifacts" / name).resolve().as_uri()
+            self.experiment_id = self.client.create_experiment(name, artifact_location=artifacts)
+        else:
+            self.experiment_id = exp.experiment_id
+        self.tags = {"flow": flow, "profile": cfg.profile, "config_digest": cfg.digest(),
+                     "trigger": "scheduled" if cfg.tracking.scheduled else "manual", **code_version(), **(tags or {})}
+        run = self.client.create_run(self.experiment_id, run_name=f"{flow}-{cfg.profile}", tags=self.tags)
+        self.run_id = run.info.run_id
+        self.client.log_batch(self.run_id, params=_params(cfg.to_dict()))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        self.client.set_terminated(self.run_id, "FAILED" if exc_type else "FINISHED")
+        return False
+
+    def log_metrics(self, metrics: dict, step: int = 0):
+        ms = _metrics(metrics, step)
+        for i in range(0, len(ms), 900):  # log_batch takes at most 1000 entries
+            self.client.log_batch(self.run_id, metrics=ms[i:i + 900])
+
+    def set_tags(self, tags: dict):
+        self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+
+    def log_artifact(self, path: Path, artifact_path: str | None = None):
+        self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def child(self, name: str, params: dict, metrics: dict | None = None, artifacts=(), tags: dict | None = None,
+              metric_history: dict | None = None) -> str:
+        """A finished child run: params, final metrics, optional per-step metric history {key: [values]}."""
+        run = self.client.create_run(self.experiment_id, run_name=name, tags={
+            "mlflow.parentRunId": self.run_id, "flow": self.flow, **(tags or {})})
+        cid = run.info.run_id
+        ms = _metrics(metrics or {})
+        for key, values in (metric_history or {}).items():
+            ms += [m for step, v in enumerate(values) for m in _metrics({key: v}, step)]
+        self.client.log_batch(cid, params=_params(params))
+        for i in range(0, len(ms), 900):
+            self.client.log_batch(cid, metrics=ms[i:i + 900])
+        for a in artifacts:
+            self.client.log_artifact(cid, str(a))
+        self.client.set_terminated(cid, "FINISHED")
+        return cid
+
+    def previous_run(self, same: str = "config_digest"):
+        """The latest finished parent run of this flow with the same tag value (for rerun comparison)."""
+        runs = self.client.search_runs(
+            [self.experiment_id],
+            filter_string=f"tags.flow = '{self.flow}' and tags.{same} = '{self.tags[same]}' and "
+                          f"attributes.status = 'FINISHED' and attributes.run_id != '{self.run_id}'",
+            order_by=["attributes.start_time DESC"], max_results=5)
+        runs = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+        return runs[0] if runs else None
+
+
+def flow_run(cfg: Config, flow: str, tags: dict | None = None) -> FlowRun:
+    return FlowRun(cfg, flow, tags)
