@@ -1,0 +1,269 @@
+"""The IPE's physical inference: noisy pybullet simulations of a tower, and the probability it falls.
+
+As the paper states it (section "The Intuitive Physics Engine Model"): friction 0.2, bounce 0.2, 1 m
+cubes of density 500 kg/m^3, gravity 9.81 m/s^2 down, 10 ms steps for 2 s. Before each run, Gaussian
+noise (sd sigma) is added to every block's horizontal position; during the first second a horizontal
+force of magnitude phi (times `force_scale` N, see flows/calibrate.py) acts at the centre of the bottom
+face of the bottom block, its direction drawn uniformly from (0, 2 pi) and redrawn at 50 Hz. A run is a
+fall if the top block's height changed by more than 0.2 m at the end.
+
+Speed (benchmarks/bench_physics.py): maximal coordinates, one pybullet client per process holding the
+ground and the cube's collision shape, bodies removed and recreated per run (not resetSimulation), and
+an early stop once the outcome is settled: after the force period, every block at rest; or, at any
+time, the top block clearly fallen and every block either moved or at rest (then neither the fall nor
+the graded response changes; benchmarks/bench_physics.py measures the agreement with full runs). Solver settings are Bullet's
+defaults: fewer iterations change outcomes.
+
+Plain numpy in, numpy out: no Ray, MLflow or config imports (tasks/physics.py builds the params).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+import pybullet as pb
+
+from ipe.seeding import rng_for
+
+# A resting tower in Bullet creeps at ~2-3 mm/s (contact jitter), so "at rest" is "every block slower
+# than REST_SPEED (m/s and rad/s) at REST_CHECKS consecutive checks", not "velocities ~0".
+REST_SPEED = 1e-2
+REST_CHECKS = 3
+CHECK_EVERY = 2     # steps between early-stop checks (20 ms at the paper's dt)
+
+
+@dataclass(frozen=True)
+class PhysicsParams:
+    """Plain values of the simulation (built from conf PhysicsConf + WorldConf by tasks/physics.py)."""
+    friction: float = 0.2
+    restitution: float = 0.2
+    gravity: float = 9.81
+    dt: float = 0.01
+    duration: float = 2.0
+    force_duration: float = 1.0
+    force_hz: float = 50.0
+    force_scale: float = 1.0
+    force_per_block: bool = True
+    fall_threshold: float = 0.2
+    move_threshold: float = 0.1
+    block_size: float = 1.0
+    density: float = 500.0
+    early_stop: bool = True
+
+    def __post_init__(self):
+        for name in ("dt", "duration", "force_hz", "block_size", "density"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"physics.{name}: must be > 0, got {getattr(self, name)!r}")
+        for name in ("friction", "gravity", "force_duration", "force_scale", "fall_threshold", "move_threshold"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"physics.{name}: must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.restitution <= 1:
+            raise ValueError(f"physics.restitution: must be in [0, 1], got {self.restitution!r}")
+        if self.force_duration > self.duration:
+            raise ValueError("physics.force_duration: must be <= physics.duration")
+
+    @classmethod
+    def from_values(cls, **values) -> "PhysicsParams":
+        """Keeps only the keys this class knows (so a whole config section's dict can be passed)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in names})
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    @property
+    def n_force_steps(self) -> int:
+        return int(round(self.force_duration / self.dt))
+
+    def force_newtons(self, phi: float, n_blocks: int) -> float:
+        """phi * force_scale N; for Experiment 4 (force_per_block) times n_blocks / 4 of the run's tower."""
+        scale = n_blocks / 4.0 if self.force_per_block else 1.0
+        return phi * self.force_scale * scale
+
+
+# ------------------------------------------------------------------ random draws of one run
+
+def _run_draws(rng: np.random.Generator, n_blocks: int, sigma: float, params: PhysicsParams):
+    """Noise first, then directions: a fixed order, so a run's draws depend only on its seed."""
+    noise = rng.normal(0.0, 1.0, size=(n_blocks, 2)) * sigma
+    n_dirs = max(1, int(math.ceil(params.force_duration * params.force_hz - 1e-9)))
+    angles = rng.uniform(0.0, 2.0 * np.pi, size=n_dirs)
+    return noise, angles
+
+
+def _direction_index(step: int, params: PhysicsParams) -> int:
+    # Which 1/force_hz interval step k's start time falls in (1e-9 guards 0.02 * 50 = 0.99999...).
+    return int(math.floor(step * params.dt * params.force_hz + 1e-9))
+
+
+# ------------------------------------------------------------------ the per-process pybullet world
+
+class _World:
+    """One DIRECT client per process: ground plane and cube shapes persist, tower bodies are recreated."""
+
+    def __init__(self):
+        self.client = pb.connect(pb.DIRECT)
+        c = self.client
+        self._plane_shape = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
+        self.plane = pb.createMultiBody(0, self._plane_shape, physicsClientId=c)
+        self._cubes: dict[float, int] = {}
+        self.bodies: list[int] = []
+        self._configured = None
+
+    def cube(self, size: float) -> int:
+        if size not in self._cubes:
+            self._cubes[size] = pb.createCollisionShape(
+                pb.GEOM_BOX, halfExtents=[size / 2] * 3, physicsClientId=self.client)
+        return self._cubes[size]
+
+    def configure(self, params: PhysicsParams):
+        key = (params.gravity, params.dt, params.friction, params.restitution)
+        if key == self._configured:
+            return
+        c = self.client
+        pb.setGravity(0, 0, -params.gravity, physicsClientId=c)
+        pb.setTimeStep(params.dt, physicsClientId=c)
+        f, r = _per_body(params.friction), _per_body(params.restitution)
+        pb.changeDynamics(self.plane, -1, lateralFriction=f, restitution=r, physicsClientId=c)
+        self._configured = key
+
+    def place(self, xyz: np.ndarray, params: PhysicsParams) -> list[int]:
+        c = self.client
+        for b in self.bodies:
+            pb.removeBody(b, physicsClientId=c)
+        shape = self.cube(params.block_size)
+        mass = params.density * params.block_size ** 3
+        f, r = _per_body(params.friction), _per_body(params.restitution)
+        self.bodies = []
+        for p in xyz:
+            b = pb.createMultiBody(mass, shape, basePosition=p.tolist(), useMaximalCoordinates=True,
+                                   physicsClientId=c)
+            pb.changeDynamics(b, -1, lateralFriction=f, restitution=r, physicsClientId=c)
+            self.bodies.append(b)
+        return self.bodies
+
+
+def _per_body(coefficient: float) -> float:
+    """Bullet combines two bodies' friction (and restitution) by multiplying them; giving every body
+    sqrt(c) makes every contact (block-block and block-ground) have the paper's c."""
+    return math.sqrt(coefficient)
+
+
+_WORLD: _World | None = None
+
+
+def _world() -> _World:
+    global _WORLD
+    if _WORLD is None or not pb.isConnected(_WORLD.client):
+        _WORLD = _World()
+    return _WORLD
+
+
+# ------------------------------------------------------------------ simulation
+
+def start_positions(block_x, block_y, size: float) -> np.ndarray:
+    """Block centres (n, 3): block i at height (i + 0.5) * size."""
+    bx, by = np.asarray(block_x, float), np.asarray(block_y, float)
+    z = (np.arange(len(bx)) + 0.5) * size
+    return np.stack([bx, by, z], axis=1)
+
+
+def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float, params: PhysicsParams):
+    """One simulation from `start` (n, 3). Returns (fell, moved_fraction)."""
+    c = world.client
+    bodies = world.place(start, params)
+    bottom, top = bodies[0], bodies[-1]
+    n_steps, n_force = params.n_steps, params.n_force_steps
+    top_z0, half = start[-1, 2], params.block_size / 2
+
+    rest_checks = 0
+    for k in range(n_steps):
+        if k < n_force and force > 0:
+            a = angles[min(_direction_index(k, params), len(angles) - 1)]
+            pos, orn = pb.getBasePositionAndOrientation(bottom, physicsClientId=c)
+            # the centre of the bottom face, where the block is now (it may have slid or tilted)
+            rot = pb.getMatrixFromQuaternion(orn)
+            at = (pos[0] - rot[2] * half, pos[1] - rot[5] * half, pos[2] - rot[8] * half)
+            pb.applyExternalForce(bottom, -1, (force * math.cos(a), force * math.sin(a), 0.0), at,
+                                  pb.WORLD_FRAME, physicsClientId=c)
+        pb.stepSimulation(physicsClientId=c)
+        done = k + 1
+        if not params.early_stop or done % CHECK_EVERY or done >= n_steps:
+            continue
+        fallen, all_moved, unmoved_at_rest, all_at_rest = _state(c, bodies, start, top_z0, params)
+        if fallen and all_moved:
+            break  # decided whatever the force still does: blocks do not climb back
+        pushed = done < n_force and force > 0
+        quiet = (fallen and unmoved_at_rest) or (all_at_rest and not pushed)
+        rest_checks = rest_checks + 1 if quiet else 0
+        if rest_checks >= REST_CHECKS:
+            break
+
+    end = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in bodies])
+    fell = abs(end[-1, 2] - top_z0) > params.fall_threshold
+    moved = np.linalg.norm(end - start, axis=1) > params.move_threshold
+    return bool(fell), float(moved.mean())
+
+
+def _state(c: int, bodies: list[int], start: np.ndarray, top_z0: float, params: PhysicsParams):
+    """(fallen, all_moved, unmoved_at_rest, all_at_rest): the top block has clearly fallen (dropped by
+    more than twice the threshold); every block has moved; every block not yet moved is slower than
+    REST_SPEED; every block is."""
+    pos = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in bodies])
+    moved = np.linalg.norm(pos - start, axis=1) > params.move_threshold
+    fallen = top_z0 - pos[-1, 2] > 2 * params.fall_threshold
+    slow = []
+    for b in bodies:
+        v, w = pb.getBaseVelocity(b, physicsClientId=c)
+        slow.append(max(abs(v[0]), abs(v[1]), abs(v[2]), abs(w[0]), abs(w[1]), abs(w[2])) < REST_SPEED)
+    slow = np.array(slow)
+    return bool(fallen), bool(moved.all()), bool(np.all(slow | moved)), bool(slow.all())
+
+
+def _check_towers(towers) -> list[tuple[np.ndarray, np.ndarray]]:
+    if len(towers) == 0:
+        raise ValueError("towers: need at least one candidate tower")
+    out = []
+    for i, t in enumerate(towers):
+        bx, by = (np.asarray(a, float) for a in t)
+        if bx.ndim != 1 or bx.shape != by.shape or len(bx) < 1:
+            raise ValueError(f"towers[{i}]: block_x and block_y must be 1-D of equal length >= 1, "
+                             f"got shapes {bx.shape} and {by.shape}")
+        if not (np.all(np.isfinite(bx)) and np.all(np.isfinite(by))):
+            raise ValueError(f"towers[{i}]: block positions must be finite")
+        out.append((bx, by))
+    return out
+
+
+def simulate_falls(towers, sigma: float, phi: float, n_runs: int, seed_parts: tuple,
+                   params: PhysicsParams) -> dict:
+    """n_runs noisy simulations; run r starts from towers[r % len(towers)] plus N(0, sigma^2) noise on
+    every block's x and y, its draws from rng_for(*seed_parts, r, sigma, phi).
+
+    Returns dict(falls=bool (n_runs,), moved_fraction=float (n_runs,)): the fall outcome of each run
+    and the fraction of its blocks whose centre moved more than params.move_threshold."""
+    towers = _check_towers(towers)
+    if not (sigma >= 0 and math.isfinite(sigma)):
+        raise ValueError(f"sigma: must be a finite number >= 0, got {sigma!r}")
+    if not (phi >= 0 and math.isfinite(phi)):
+        raise ValueError(f"phi: must be a finite number >= 0, got {phi!r}")
+    if int(n_runs) != n_runs or n_runs < 1:
+        raise ValueError(f"n_runs: must be an integer >= 1, got {n_runs!r}")
+    world = _world()
+    world.configure(params)
+    falls = np.zeros(n_runs, bool)
+    moved = np.zeros(n_runs, float)
+    for r in range(int(n_runs)):
+        bx, by = towers[r % len(towers)]
+        rng = rng_for(*seed_parts, r, float(sigma), float(phi))
+        noise, angles = _run_draws(rng, len(bx), sigma, params)
+        start = start_positions(bx + noise[:, 0], by + noise[:, 1], params.block_size)
+        falls[r], moved[r] = run_once(world, start, angles, params.force_newtons(phi, len(bx)), params)
+    return {"falls": falls, "moved_fraction": moved}
+
+
+def p_fall(towers, sigma: float, phi: float, n_runs: int, seed_parts: tuple, params: PhysicsParams) -> float:
+    """The IPE's probability that the scene falls: the fraction of its noisy runs that fell."""
+    return float(simulate_falls(towers, sigma, phi, n_runs, seed_parts, params)["falls"].mean())

@@ -1,0 +1,151 @@
+"""Noisy IPE simulations (real pybullet) and the sigma x phi sweep (real Ray, real Parquet)."""
+import dataclasses
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import ray
+
+from conf import load_config
+from ipe import physics as ph
+from ipe.physics import PhysicsParams, p_fall, simulate_falls
+from ipe.seeding import rng_for
+from ipe.world import is_stable, sample_tower
+from tasks.physics import perfect_scenes, physics_params, sweep
+
+PARAMS = PhysicsParams()  # the paper's values, force_scale 1 (phi in Newtons)
+STRAIGHT = [(np.zeros(4), np.zeros(4))]
+STAIRCASE = [(np.array([0.0, 0.6, 1.2, 1.8]), np.zeros(4))]
+
+
+@pytest.fixture(scope="module")
+def ray_2cpu():
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False)
+    yield
+
+
+def stable_set(n=8):
+    """Stable 4-block towers away from the rule's boundary (so sigma=0, phi=0 never topples them)."""
+    rng, out = rng_for(7, "test_physics_stable"), []
+    while len(out) < n:
+        bx, by = sample_tower(rng, 4, 0.2)
+        if is_stable(bx, by) and is_stable(bx * 1.15, by * 1.15):
+            out.append((bx, by))
+    return out
+
+
+def test_straight_tower_never_falls_and_staircase_always_does():
+    calm = simulate_falls(STRAIGHT, 0.0, 0.0, 5, ("t", 1), PARAMS)
+    assert not calm["falls"].any() and np.all(calm["moved_fraction"] == 0)
+    fall = simulate_falls(STAIRCASE, 0.0, 0.0, 5, ("t", 2), PARAMS)
+    assert fall["falls"].all() and np.all(fall["moved_fraction"] >= 0.5)
+
+
+def test_contacts_have_the_papers_friction():
+    # Bullet multiplies two bodies' coefficients; each body gets sqrt(0.2) so a contact has 0.2:
+    # a block sliding on the ground decelerates at mu * g.
+    w = ph._world()
+    w.configure(PARAMS)
+    (b,) = w.place(np.array([[0.0, 0.0, 0.5]]), PARAMS)
+    for _ in range(10):
+        ph.pb.stepSimulation(physicsClientId=w.client)
+    ph.pb.resetBaseVelocity(b, [2.0, 0, 0], [0, 0, 0], physicsClientId=w.client)
+    for _ in range(10):
+        ph.pb.stepSimulation(physicsClientId=w.client)
+    v1 = ph.pb.getBaseVelocity(b, physicsClientId=w.client)[0][0]
+    for _ in range(40):
+        ph.pb.stepSimulation(physicsClientId=w.client)
+    v2 = ph.pb.getBaseVelocity(b, physicsClientId=w.client)[0][0]
+    decel = (v1 - v2) / 0.4
+    assert abs(decel - 0.2 * 9.81) < 0.15, decel
+
+
+def test_p_fall_rises_with_sigma_and_force():
+    towers = stable_set()
+    def mean_p(sigma, newtons):
+        return np.mean([p_fall([t], sigma, newtons, 6, ("rise", i), PARAMS) for i, t in enumerate(towers)])
+    by_sigma = [mean_p(s, 0.0) for s in (0.0, 0.1, 0.2)]
+    assert by_sigma[0] == 0.0 and by_sigma[0] < by_sigma[1] < by_sigma[2], by_sigma
+    by_force = [mean_p(0.0, f) for f in (0.0, 14_000.0, 24_000.0)]  # Newtons (force_scale 1)
+    assert by_force[0] < by_force[1] < by_force[2], by_force
+
+
+def test_force_units_and_per_block_scaling():
+    p = PhysicsParams(force_scale=300.0)
+    assert p.force_newtons(40, 4) == 12_000 and p.force_newtons(40, 5) == 15_000
+    assert dataclasses.replace(p, force_per_block=False).force_newtons(40, 5) == 12_000
+
+
+def test_bad_inputs_name_the_field():
+    with pytest.raises(ValueError, match="sigma"):
+        simulate_falls(STRAIGHT, -0.1, 0.0, 2, ("x",), PARAMS)
+    with pytest.raises(ValueError, match="n_runs"):
+        simulate_falls(STRAIGHT, 0.0, 0.0, 0, ("x",), PARAMS)
+    with pytest.raises(ValueError, match=r"towers\[0\]"):
+        simulate_falls([(np.zeros(3), np.zeros(2))], 0.0, 0.0, 2, ("x",), PARAMS)
+    with pytest.raises(ValueError, match="physics.dt"):
+        PhysicsParams(dt=0.0)
+
+
+def _noisy_case():
+    towers = [(np.array([0.0, 0.3, 0.1, 0.4]), np.array([0.0, -0.2, 0.1, 0.0])),
+              (np.array([0.0, 0.2, 0.5]), np.zeros(3))]  # candidates of different sizes
+    return towers, 0.1, 15_000.0, 8, (2016, "det", "scene-1")
+
+
+def test_same_inputs_same_result_in_any_order_and_process(ray_2cpu):
+    towers, sigma, phi, n, seed = _noisy_case()
+    first = simulate_falls(towers, sigma, phi, n, seed, PARAMS)
+    simulate_falls(STAIRCASE, 0.2, 20_000.0, 3, ("other",), PARAMS)  # different history in this client
+    again = simulate_falls(towers, sigma, phi, n, seed, PARAMS)
+    remote = ray.get(ray.remote(simulate_falls).remote(towers, sigma, phi, n, seed, PARAMS))
+    for out in (again, remote):
+        assert np.array_equal(out["falls"], first["falls"])
+        assert np.array_equal(out["moved_fraction"], first["moved_fraction"])
+    assert 0 < first["falls"].mean() < 1 or first["moved_fraction"].std() > 0  # a case where noise matters
+    other_seed = simulate_falls(towers, sigma, phi, n, (2016, "det", "scene-2"), PARAMS)
+    assert not np.array_equal(other_seed["moved_fraction"], first["moved_fraction"])
+
+
+def test_ray_sweep_writes_one_row_per_scene_and_cell(ray_2cpu, tmp_path):
+    cfg = load_config("laptop", {"data_root": str(tmp_path), "physics": {"n_runs": 3}})
+    scenes = [("s-a", STRAIGHT), ("s-b", STAIRCASE), ("s-c", stable_set(1)),
+              ("s-d", [STRAIGHT[0], STAIRCASE[0]])]
+    out = tmp_path / "pred" / "ipe.parquet"
+    table = sweep(cfg, scenes, sigmas=(0.0, 0.1), phis=(0.0, 40.0), force_scale=350.0, out_path=out,
+                  scenes_per_task=2)
+    back = pq.read_table(out)
+    assert back.equals(table) and back.num_rows == 4 * 4
+    assert back.column_names == ["scene_id", "model", "sigma", "phi", "force_scale", "n_runs", "p_fall",
+                                 "pred_fall", "moved_fraction"]
+    d = back.to_pydict()
+    assert set(zip(d["scene_id"], d["sigma"], d["phi"])) == {
+        (s, a, b) for s in ("s-a", "s-b", "s-c", "s-d") for a in (0.0, 0.1) for b in (0.0, 40.0)}
+    assert set(d["model"]) == {"ipe_perfect"} and set(d["force_scale"]) == {350.0} and set(d["n_runs"]) == {3}
+    rows = {(s, a, b): (p, m) for s, a, b, p, m in zip(d["scene_id"], d["sigma"], d["phi"], d["p_fall"],
+                                                      d["moved_fraction"])}
+    assert rows[("s-a", 0.0, 0.0)] == (0.0, 0.0) and rows[("s-b", 0.0, 0.0)][0] == 1.0
+    assert rows[("s-d", 0.0, 0.0)][0] == pytest.approx(1 / 3)  # runs 0, 2 straight, run 1 the staircase
+    assert all(pf == (p > 0.5) for pf, p in zip(d["pred_fall"], d["p_fall"]))
+    # in-process, one chunk: the same rows (deterministic whatever the chunking or the worker)
+    local = ph.simulate_falls(STAIRCASE, 0.1, 40.0 * 350.0, 3, (cfg.seed, "ipe_physics", "s-b"),
+                              physics_params(cfg, 350.0))
+    assert rows[("s-b", 0.1, 40.0)][0] == local["falls"].mean()
+
+
+def test_sweep_checks_inputs_before_work(tmp_path):
+    cfg = load_config("laptop", {"data_root": str(tmp_path)})
+    with pytest.raises(ValueError, match="grid.phi"):
+        sweep(cfg, [("a", STRAIGHT)], phis=(-1.0,))
+    with pytest.raises(ValueError, match="towers is empty"):
+        sweep(cfg, [("a", [])])
+    with pytest.raises(ValueError, match="appears twice"):
+        sweep(cfg, [("a", STRAIGHT), ("a", STRAIGHT)])
+
+
+def test_perfect_scenes_reads_geometry_columns():
+    import pyarrow as pa
+    t = pa.table({"scene_id": ["x"], "block_x": [[0.0, 0.1]], "block_y": [[0.0, 0.0]]})
+    ((sid, towers),) = perfect_scenes(t)
+    assert sid == "x" and len(towers) == 1 and np.allclose(towers[0][0], [0.0, 0.1])
