@@ -123,6 +123,24 @@ class TrackingConf:
 
 
 @dataclass(frozen=True)
+class HumanConf:
+    datasets: tuple = _f(("test",), "datasets whose images the behavioural experiment shows", choices=DATASET_NAMES)
+    group_size: int = _f(10, "test images per group (the paper's 10); a remainder forms one smaller group", min=1)
+    catch_per_kind: int = _f(2, "easy catch trials per group of each kind, stable and unstable (the paper's 2 + 2)",
+                             min=1)
+    responses_per_group: int = _f(80, "valid responses wanted per group (the paper's 80); full groups get no one",
+                                  min=1)
+    session_timeout_min: float = _f(60.0, "an unfinished session stops holding its group's place after this, min",
+                                    min=0.0, min_exclusive=True)
+    host: str = _f("127.0.0.1", "address the experiment server listens on (0.0.0.0: every interface)")
+    port: int = _f(8016, "port of the experiment server", min=1, max=65535)
+    admin_token: str = _f("", "token for /admin: '' = a random one, printed at startup")
+    db: str = _f("", "SQLite file of every answer: '' = DATA_ROOT/human/responses.sqlite")
+    responses: str = _f("", "the human-response CSV export writes and the analyses read: "
+                            "'' = DATA_ROOT/human/human_responses.csv")
+
+
+@dataclass(frozen=True)
 class Config:
     profile: str = _f("laptop", "profile the defaults came from", choices=PROFILES)
     data_root: str = _f("data", "folder holding stimuli, predictions and reports")
@@ -135,6 +153,7 @@ class Config:
     grid: GridConf = field(default_factory=GridConf, metadata={"help": "sigma x phi grid"})
     vision: VisionConf = field(default_factory=VisionConf, metadata={"help": "IPE Bayesian vision"})
     tracking: TrackingConf = field(default_factory=TrackingConf, metadata={"help": "MLflow tracking"})
+    human: HumanConf = field(default_factory=HumanConf, metadata={"help": "behavioural experiment"})
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
