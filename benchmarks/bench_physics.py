@@ -1,0 +1,186 @@
+"""IPE physics: the fast simulation (ipe/physics.py) against the naive one, and 1 vs 2 Ray workers.
+
+Naive: resetSimulation and recreate everything (ground, shapes, bodies) for every simulation, default
+(reduced) coordinates, always the full 200 steps. Fast: maximal coordinates, ground and collision shape
+kept, bodies removed and recreated, early stop. Both see the same towers, noise and force directions,
+so their fall outcomes are compared run by run.
+
+    .venv/bin/python benchmarks/bench_physics.py [--towers 500] [--force-scale S] [--out benchmarks/results/physics.json]
+
+--force-scale defaults to the fitted one in DATA_ROOT/calibration/force_scale.json if present (else 350,
+about what Table 1 needs); phi = 40 is run both literally (40 N) and at that scale.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+import ray
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ipe import physics as ph  # noqa: E402
+from ipe.seeding import rng_for  # noqa: E402
+from ipe.world import is_stable, offset_sd_for, sample_tower  # noqa: E402
+from tasks.store import write_json  # noqa: E402
+
+SIGMAS = (0.0, 0.1)
+PAPER_SIMS = 1000 * 25 * 20  # the paper's grid: 1,000 scenes x 25 cells x 20 runs
+
+
+def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, c: int) -> bool:
+    pb.resetSimulation(physicsClientId=c)
+    pb.setGravity(0, 0, -p.gravity, physicsClientId=c)
+    pb.setTimeStep(p.dt, physicsClientId=c)
+    f, r = math.sqrt(p.friction), math.sqrt(p.restitution)
+    plane = pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c), physicsClientId=c)
+    pb.changeDynamics(plane, -1, lateralFriction=f, restitution=r, physicsClientId=c)
+    shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[p.block_size / 2] * 3, physicsClientId=c)
+    bodies = []
+    for xyz in start:
+        b = pb.createMultiBody(p.density * p.block_size ** 3, shape, basePosition=xyz.tolist(), physicsClientId=c)
+        pb.changeDynamics(b, -1, lateralFriction=f, restitution=r, physicsClientId=c)
+        bodies.append(b)
+    half = p.block_size / 2
+    for k in range(p.n_steps):
+        if k < p.n_force_steps and force > 0:
+            a = angles[min(ph._direction_index(k, p), len(angles) - 1)]
+            pos, orn = pb.getBasePositionAndOrientation(bodies[0], physicsClientId=c)
+            rot = pb.getMatrixFromQuaternion(orn)
+            at = (pos[0] - rot[2] * half, pos[1] - rot[5] * half, pos[2] - rot[8] * half)
+            pb.applyExternalForce(bodies[0], -1, (force * math.cos(a), force * math.sin(a), 0), at,
+                                  pb.WORLD_FRAME, physicsClientId=c)
+        pb.stepSimulation(physicsClientId=c)
+    z = pb.getBasePositionAndOrientation(bodies[-1], physicsClientId=c)[0][2]
+    return abs(z - start[-1, 2]) > p.fall_threshold
+
+
+def compare(towers, settings, p: ph.PhysicsParams):
+    """Interleaved per simulation (naive, then fast, same draws), so machine load hits both alike."""
+    c = pb.connect(pb.DIRECT)
+    world = ph._world()
+    world.configure(p)
+    full = ph.PhysicsParams(**{**p.__dict__, "early_stop": False})
+    out = {}
+    for label, sigma, newtons in settings:
+        t_naive = t_fast = 0.0
+        same = same_early = rule_naive = rule_fast = 0
+        for i, (bx, by) in enumerate(towers):
+            rng = rng_for("bench_physics", i, 0, sigma, newtons)
+            noise, angles = ph._run_draws(rng, len(bx), sigma, p)
+            start = ph.start_positions(bx + noise[:, 0], by + noise[:, 1], p.block_size)
+            t0 = time.perf_counter()
+            a = naive_once(start, angles, newtons, p, c)
+            t1 = time.perf_counter()
+            world.configure(p)
+            b, _ = ph.run_once(world, start, angles, newtons, p)
+            t2 = time.perf_counter()
+            t_naive += t1 - t0
+            t_fast += t2 - t1
+            same += a == b
+            # which lever a disagreement comes from: the early stop alone (fast vs fast run to 2 s) ...
+            same_early += b == ph.run_once(world, start, angles, newtons, full)[0]
+            if newtons == 0:  # ... and, unforced, who agrees with the centre-of-mass rule
+                unstable = not is_stable(start[:, 0], start[:, 1])
+                rule_naive += a == unstable
+                rule_fast += b == unstable
+        n = len(towers)
+        out[label] = {"sigma": sigma, "force_newtons": newtons, "naive_ms": 1e3 * t_naive / n,
+                      "fast_ms": 1e3 * t_fast / n, "speedup": t_naive / t_fast, "agreement": same / n,
+                      "agreement_early_stop_only": same_early / n}
+        if newtons == 0:
+            out[label].update(rule_agreement_naive=rule_naive / n, rule_agreement_fast=rule_fast / n)
+        print(f"  {label:28s} naive {out[label]['naive_ms']:6.2f} ms  fast {out[label]['fast_ms']:6.2f} ms  "
+              f"x{out[label]['speedup']:.2f}  same outcome {same}/{n} (early stop alone {same_early}/{n})", flush=True)
+    pb.disconnect(c)
+    return out
+
+
+def _chunk(towers, sigma, newtons, p, offset):
+    t = time.perf_counter()
+    for i, tower in enumerate(towers):
+        ph.simulate_falls([tower], sigma, newtons, 1, ("bench_physics_ray", offset + i), p)
+    return time.perf_counter() - t
+
+
+def ray_scaling(towers, sigma, newtons, p, n_chunks=8):
+    """Same chunks run with tasks needing 2 CPUs (one at a time) and 1 CPU (two at a time)."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    size = math.ceil(len(towers) / n_chunks)
+    chunks = [(towers[a:a + size], a) for a in range(0, len(towers), size)]
+    walls = {}
+    for workers, cpus in ((1, 2), (2, 1)):
+        task = ray.remote(num_cpus=cpus)(_chunk)
+        ray.get([task.remote(towers[:2], sigma, newtons, p, 0) for _ in range(2)])  # warm the workers
+        t = time.perf_counter()
+        ray.get([task.remote(ch, sigma, newtons, p, a) for ch, a in chunks])
+        walls[workers] = time.perf_counter() - t
+        print(f"  {workers} worker(s): {walls[workers]:.2f} s for {len(towers)} simulations", flush=True)
+    ray.shutdown()
+    return walls
+
+
+def default_scale() -> float:
+    path = Path(os.environ.get("DATA_ROOT", ROOT / "data")) / "calibration" / "force_scale.json"
+    if path.exists():
+        return float(json.loads(path.read_text())["force_scale"])
+    return 350.0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--towers", type=int, default=500, help="random 4-block towers (>= 10)")
+    ap.add_argument("--force-scale", type=float, default=None, help="N per unit phi for the calibrated settings")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "physics.json"))
+    a = ap.parse_args(argv)
+    if a.towers < 10:
+        ap.error("--towers: must be >= 10")
+    scale = a.force_scale if a.force_scale is not None else default_scale()
+    if not scale > 0:
+        ap.error("--force-scale: must be > 0")
+    p = ph.PhysicsParams()
+    rng = rng_for("bench_physics", "towers")
+    towers = [sample_tower(rng, 4, offset_sd_for(4)) for _ in range(a.towers)]
+    settings = [(f"sigma={s} phi=0", s, 0.0) for s in SIGMAS]
+    settings += [(f"sigma={s} phi=40 literal (40 N)", s, 40.0) for s in SIGMAS]
+    settings += [(f"sigma={s} phi=40 x {scale:g} N", s, 40.0 * scale) for s in SIGMAS]
+    print(f"{a.towers} towers x {len(settings)} settings, naive vs fast, one core:", flush=True)
+    per = compare(towers, settings, p)
+    n_total = a.towers * len(settings)
+    naive_ms = sum(v["naive_ms"] for v in per.values()) / len(per)
+    fast_ms = sum(v["fast_ms"] for v in per.values()) / len(per)
+    agreement = sum(v["agreement"] for v in per.values()) / len(per)
+    agreement_early = sum(v["agreement_early_stop_only"] for v in per.values()) / len(per)
+    print("Ray scaling (fast simulation, calibrated force, sigma=0.1):", flush=True)
+    walls = ray_scaling(towers, 0.1, 40.0 * scale, p)
+    ratio = walls[1] / walls[2]
+    # The paper's grid: one phi=0 column, four forced columns (~phi 40 x scale), mean over both sigmas.
+    grid_ms = (np.mean([per[f"sigma={s} phi=0"]["fast_ms"] for s in SIGMAS])
+               + 4 * np.mean([per[f"sigma={s} phi=40 x {scale:g} N"]["fast_ms"] for s in SIGMAS])) / 5
+    result = {
+        "towers": a.towers, "simulations_per_method": n_total, "force_scale": scale,
+        "naive_ms_per_sim": naive_ms, "fast_ms_per_sim": fast_ms, "speedup": naive_ms / fast_ms,
+        "outcome_agreement": agreement, "outcome_agreement_early_stop_only": agreement_early,
+        "per_setting": per,
+        "ray_1_worker_s": walls[1], "ray_2_workers_s": walls[2], "ray_2_vs_1_speedup": ratio,
+        "paper_grid_simulations": PAPER_SIMS, "paper_grid_fast_ms_per_sim_one_core": grid_ms,
+        "paper_grid_projected_s_on_2_cores": PAPER_SIMS * grid_ms / 1e3 / ratio,
+        "notes": "ms are means over settings (each setting equally weighted); the projection weights one phi=0 "
+                 "and four calibrated-force columns and divides by the measured 2-worker speedup.",
+    }
+    print(f"naive {naive_ms:.2f} ms/sim, fast {fast_ms:.2f} ms/sim: x{naive_ms / fast_ms:.2f}; "
+          f"same outcome {100 * agreement:.2f}% (early stop alone {100 * agreement_early:.2f}%); 2 workers x{ratio:.2f}; paper grid on 2 cores "
+          f"~{result['paper_grid_projected_s_on_2_cores'] / 60:.1f} min", flush=True)
+    write_json(result, Path(a.out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,199 @@
+"""Fit the force scale (Newtons per unit of phi) so that the perfect-perception IPE matches Table 1.
+
+    python flows/calibrate.py [profile=laptop] [data_root=DIR] [key=value ...] [--lo=30] [--hi=3000]
+                              [--coarse=6] [--refine=4]
+
+Why: read literally (force_scale = 1: phi = 35..50 N on 500 kg blocks, friction 0.2) the force changes
+almost nothing (sliding the bottom block needs ~3,900 N), yet Table 1's accuracy falls from 94% to 64%
+along phi. Only force_scale is fitted (1-D: a coarse log-spaced grid over [lo, hi], then golden-section
+refinement in log scale), by least squares on Table 1's 25 accuracy points, using the Experiment 1 test
+set geometry (perfect perception, model "ipe_perfect"). Tables 2 and 3 are not used. Every run's draws
+depend on (scene, run, sigma, phi), not on the scale: common random numbers make the loss a smooth
+function of the scale. The phi = 0 column does not depend on the scale and is simulated once.
+
+Note: Table 1's sigma = 0 row is not 100% at phi = 0 because the paper's IPE simulated *inferred*
+geometry (Bayesian vision); with perfect perception ours is ~100% there. That gap is reported, not tuned.
+For Experiment 4 the force also scales with the tower: phi * force_scale * n_blocks / 4
+(physics.force_per_block), n_blocks of the tower each run starts from.
+
+Writes DATA_ROOT/calibration/force_scale.json and .md (atomically) and logs an MLflow run
+(experiment "calibrate") from this driver only.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from conf import ConfigError, config_from_argv, help_text  # noqa: E402
+from tasks import store  # noqa: E402
+from tasks.physics import perfect_scenes, sweep, test_geometry  # noqa: E402
+
+REFERENCE = Path("/work/shared/reference/zhang2016_results.json")
+GOLDEN = (math.sqrt(5) - 1) / 2
+
+
+def log_to_mlflow(cfg, result: dict, artifacts: list[Path]) -> str:
+    """Driver-only MLflow logging (to be swapped for tasks/tracking.py): params, metrics, artifacts."""
+    import mlflow
+    mlflow.set_tracking_uri(os.environ.get("MLFLOW_TRACKING_URI")
+                            or f"sqlite:///{(Path(cfg.data_root) / 'mlflow.db').resolve()}")
+    mlflow.set_experiment("calibrate")
+    with mlflow.start_run(run_name=f"force_scale-{cfg.profile}") as run:
+        mlflow.log_params({"force_scale": result["force_scale"], "grid_sigma": list(cfg.grid.sigma),
+                           "grid_phi": list(cfg.grid.phi), "n_runs": cfg.physics.n_runs,
+                           "n_scenes": result["n_scenes"], "profile": cfg.profile, "seed": cfg.seed})
+        metrics = {"loss": result["loss"], "rmse": result["rmse"], "loss_literal": result["loss_literal"]}
+        for cell in result["cells"]:
+            metrics[f"residual_s{cell['sigma']:g}_p{cell['phi']:g}"] = cell["residual"]
+        mlflow.log_metrics(metrics)
+        for path in artifacts:
+            mlflow.log_artifact(str(path))
+        return run.info.run_id
+
+
+def table1(cfg) -> np.ndarray:
+    ref = store.read_json(REFERENCE)["table1_ipe_grid"]
+    if list(map(float, ref["sigma"])) != list(cfg.grid.sigma) or list(map(float, ref["phi"])) != list(cfg.grid.phi):
+        raise ConfigError(f"grid.sigma / grid.phi must be Table 1's {ref['sigma']} x {ref['phi']} to calibrate, "
+                          f"got {list(cfg.grid.sigma)} x {list(cfg.grid.phi)}")
+    return np.array(ref["accuracy"], float)
+
+
+def accuracy_grid(cfg, table, stable: dict) -> np.ndarray:
+    """Percent correct per (sigma, phi): a scene is judged 'falls' when p_fall > 0.5."""
+    d = table.to_pydict()
+    correct = {}
+    for sid, s, p, pred in zip(d["scene_id"], d["sigma"], d["phi"], d["pred_fall"]):
+        correct.setdefault((s, p), []).append(pred != stable[sid])
+    return np.array([[100.0 * np.mean(correct[(s, p)]) for p in cfg.grid.phi] for s in cfg.grid.sigma])
+
+
+class Objective:
+    """Accuracy grid and loss at a force scale; phi = 0 simulated once, every evaluation remembered."""
+
+    def __init__(self, cfg, scenes, stable, target):
+        self.cfg, self.scenes, self.stable, self.target = cfg, scenes, stable, target
+        self.forced = tuple(p for p in cfg.grid.phi if p > 0)
+        unforced = tuple(p for p in cfg.grid.phi if p == 0)
+        self.base = sweep(cfg, scenes, phis=unforced, force_scale=1.0) if unforced else None
+        self.seen: dict[float, tuple[float, np.ndarray]] = {}
+
+    def __call__(self, scale: float) -> float:
+        if scale not in self.seen:
+            import pyarrow as pa
+            parts = [sweep(self.cfg, self.scenes, phis=self.forced, force_scale=scale)] if self.forced else []
+            table = pa.concat_tables(([self.base] if self.base is not None else []) + parts)
+            grid = accuracy_grid(self.cfg, table, self.stable)
+            self.seen[scale] = (float(np.sum((grid - self.target) ** 2)), grid)
+            print(f"  force_scale {scale:9.3f}: loss {self.seen[scale][0]:9.1f}", flush=True)
+        return self.seen[scale][0]
+
+
+def fit_scale(f: Objective, lo: float, hi: float, coarse: int, refine: int) -> float:
+    """Coarse log-spaced grid, then golden section in log scale on the bracket around the best point."""
+    xs = np.exp(np.linspace(math.log(lo), math.log(hi), coarse))
+    losses = [f(float(x)) for x in xs]
+    i = int(np.argmin(losses))
+    a, b = math.log(xs[max(i - 1, 0)]), math.log(xs[min(i + 1, coarse - 1)])
+    c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
+    for _ in range(refine):
+        if f(math.exp(c)) < f(math.exp(d)):
+            b, d = d, c
+            c = b - GOLDEN * (b - a)
+        else:
+            a, c = c, d
+            d = a + GOLDEN * (b - a)
+    return min(f.seen, key=lambda s: f.seen[s][0])
+
+
+def markdown(cfg, result) -> str:
+    sig, phi = cfg.grid.sigma, cfg.grid.phi
+    def grid_md(title, g):
+        rows = [f"**{title}**", "", "| sigma \\ phi | " + " | ".join(f"{p:g}" for p in phi) + " |",
+                "|---|" + "---|" * len(phi)]
+        rows += [f"| {s:g} | " + " | ".join(f"{v:.1f}" for v in g[i]) + " |" for i, s in enumerate(sig)]
+        return "\n".join(rows) + "\n"
+    return "\n".join([
+        f"# Force scale calibration ({cfg.profile} profile, {result['n_scenes']} test scenes, "
+        f"{cfg.physics.n_runs} runs per cell)", "",
+        f"Fitted force_scale = **{result['force_scale']:.2f} N per unit phi** "
+        f"(loss {result['loss']:.1f} squared points, RMSE {result['rmse']:.2f} points; literal scale 1: "
+        f"loss {result['loss_literal']:.1f}).", "",
+        grid_md("Table 1 (paper, %)", np.array(result["table1"])),
+        grid_md("Ours, literal force (force_scale = 1), %", np.array(result["grid_literal"])),
+        grid_md(f"Ours, calibrated (force_scale = {result['force_scale']:.2f}), %", np.array(result["grid_calibrated"])),
+        grid_md("Residual, calibrated - Table 1 (points)", np.array(result["residuals"])),
+        result["note"], ""])
+
+
+def main(argv: list[str]) -> int:
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        print(help_text())
+        return 0
+    opts = {"lo": 30.0, "hi": 3000.0, "coarse": 6.0, "refine": 4.0}
+    rest = []
+    for a in argv:
+        if a.startswith("--"):
+            key, _, value = a[2:].partition("=")
+            if key not in opts:
+                raise ConfigError(f"--{key}: unknown option; options: {', '.join('--' + k for k in opts)}")
+            try:
+                opts[key] = float(value)
+            except ValueError:
+                raise ConfigError(f"--{key}: expected a number, got {value!r}") from None
+        else:
+            rest.append(a)
+    if not 0 < opts["lo"] < opts["hi"]:
+        raise ConfigError(f"--lo, --hi: need 0 < lo < hi, got {opts['lo']}, {opts['hi']}")
+    if opts["coarse"] < 3 or opts["refine"] < 0:
+        raise ConfigError("--coarse must be >= 3 and --refine >= 0")
+    cfg = config_from_argv(rest)
+    target = table1(cfg)
+
+    geometry = test_geometry(cfg, "test")
+    scenes = perfect_scenes(geometry)
+    stable = dict(zip(geometry.column("scene_id").to_pylist(), geometry.column("stable").to_pylist()))
+    print(f"calibrating force_scale on {len(scenes)} test scenes, {cfg.physics.n_runs} runs per cell", flush=True)
+    f = Objective(cfg, scenes, stable, target)
+    literal_loss = f(1.0)
+    scale = fit_scale(f, opts["lo"], opts["hi"], int(opts["coarse"]), int(opts["refine"]))
+    loss, grid = f.seen[scale]
+    resid = grid - target
+    result = {
+        "force_scale": scale, "loss": loss, "rmse": float(np.sqrt(np.mean(resid ** 2))),
+        "loss_literal": literal_loss, "n_scenes": len(scenes), "n_runs": cfg.physics.n_runs,
+        "profile": cfg.profile, "seed": cfg.seed, "sigma": list(cfg.grid.sigma), "phi": list(cfg.grid.phi),
+        "table1": target.tolist(), "grid_literal": f.seen[1.0][1].tolist(), "grid_calibrated": grid.tolist(),
+        "residuals": resid.tolist(),
+        "cells": [{"sigma": s, "phi": p, "table1": target[i, j], "ours": grid[i, j], "residual": resid[i, j]}
+                  for i, s in enumerate(cfg.grid.sigma) for j, p in enumerate(cfg.grid.phi)],
+        "evaluations": [{"force_scale": s, "loss": v[0]} for s, v in sorted(f.seen.items())],
+        "search": opts,
+        "note": ("Only force_scale was fitted (least squares on Table 1's 25 accuracy points; Tables 2 and 3 "
+                 "unused). Table 1's sigma=0, phi=0 cell is not 100% because the paper's IPE simulated geometry "
+                 "inferred by its Bayesian vision; ours uses perfect perception, so that row's residual is "
+                 "left as it is, not tuned. For Experiment 4 the force is phi * force_scale * n_blocks / 4 "
+                 "(physics.force_per_block)."),
+    }
+    out = Path(cfg.data_root) / "calibration"
+    js = store.write_json(result, out / "force_scale.json")
+    md = store.write_text(markdown(cfg, result), out / "force_scale.md")
+    run_id = log_to_mlflow(cfg, result, [js, md])
+    print(markdown(cfg, result))
+    print(f"wrote {js} and {md}; MLflow run {run_id} (experiment 'calibrate')")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main(sys.argv[1:]))
+    except ConfigError as e:
+        sys.exit(f"error: {e}")
