@@ -1,0 +1,71 @@
+"""The behavioural experiment (Zhang et al. 2016, "Behavioral Experiments"): serve it, then export it.
+
+Usage:
+    python flows/human_experiment.py serve                        # http://127.0.0.1:8016/, laptop profile
+    python flows/human_experiment.py serve profile=paper human.host=0.0.0.0 human.port=8080
+    python flows/human_experiment.py export                       # -> DATA_ROOT/human/human_responses.csv
+    python flows/human_experiment.py --help                       # every key (see [human])
+
+The test images (human.datasets, default test) are cut at random (seeded) into groups of
+human.group_size with 2 + 2 easy catch trials each; each participant judges one group. Every answer is
+committed to DATA_ROOT/human/responses.sqlite before it is acknowledged. The admin page (progress per
+group) is at /admin?token=..., printed at startup. Send participants to /?workerId=ID (or
+?PROLIFIC_PID=ID) and they get a completion code at the end. `export` writes the human-response CSV
+(scene_id,n_responses,n_fall; valid participants only) and a .summary.json of exclusions; format in
+docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
+"""
+import secrets
+import sys
+
+from conf.cli import parse_cli
+from tasks.human_design import build_design, db_path, load_images, responses_path
+from tasks.stimuli import ensure_datasets
+
+COMMANDS = ("serve", "export")
+
+
+def _setup(cfg):
+    try:
+        return build_design(cfg)
+    except FileNotFoundError:  # stimuli not made yet: make them (Ray only when there is work)
+        from tasks.runtime import init_ray
+        init_ray(cfg.ray)
+        ensure_datasets(cfg, list(cfg.human.datasets))
+        return build_design(cfg)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = argv.pop(0) if argv and argv[0] in COMMANDS else None
+    cfg = parse_cli(argv, __doc__)
+    if command is None:
+        print(f"error: name a command first: {' or '.join(COMMANDS)} (see --help)", file=sys.stderr)
+        raise SystemExit(2)
+    from tasks.human_store import ResponseStore
+    design = _setup(cfg)
+    rs = ResponseStore(db_path(cfg), design, cfg.seed, cfg.human.session_timeout_min * 60)
+    try:
+        if command == "export":
+            from tasks.human_export import export_responses
+            s = export_responses(rs, design, responses_path(cfg), cfg.human.responses_per_group)
+            print(f"{s['n_valid']} valid of {s['n_sessions']} sessions ({s['n_excluded']} excluded: "
+                  f"{s['excluded_by_kind'] or 'none'}); {s['n_scenes_judged']} of {s['n_scenes']} scenes judged; "
+                  f"{s['groups_complete']} of {s['n_groups']} groups complete")
+            print(f"wrote {responses_path(cfg)}")
+            return s
+        from tasks.human_app import make_app, make_server
+        token = cfg.human.admin_token or secrets.token_urlsafe(16)
+        app = make_app(rs, load_images(cfg, design), cfg.human.responses_per_group, token)
+        base = f"http://{cfg.human.host}:{cfg.human.port}"
+        print(f"{len(design.groups)} groups of {cfg.human.group_size} images + {2 * cfg.human.catch_per_kind} "
+              f"catch trials; {cfg.human.responses_per_group} valid responses wanted per group")
+        print(f"answers: {db_path(cfg)}")
+        print(f"participants: {base}/?workerId=ID")
+        print(f"admin:        {base}/admin?token={token}", flush=True)
+        make_server(app, cfg.human.host, cfg.human.port).run()
+    finally:
+        rs.close()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

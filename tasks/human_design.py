@@ -1,0 +1,126 @@
+"""The experiment's design, from the config: groups of test images, their catch trials, and the images.
+
+Catch trials are dedicated scenes, not picked from the datasets: every test image must stay in the
+groups to be judged, and the training pool's natural towers are rarely *clearly* stable or unstable
+(and the paper-scale pool is 200,000 images to scan). Each catch tower is built to be unambiguous
+(`tasks.human_protocol.catch_tower`), drawn from its own seeded stream, and rendered by the same
+TowerRenderer with the same camera distribution as the stimuli; an unstable one is seen with its
+overhang side-on (Experiment 3's restricted camera), so that it is visually apparent. They are cached
+in DATA_ROOT/human/catch-<digest>.parquet (a few hundred images: seconds, in-process, no Ray).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from conf import Config, ConfigError
+from ipe.camera import sample_camera
+from ipe.render import TowerRenderer, encode_png
+from ipe.seeding import rng_for
+from ipe.world import visual_instability
+from tasks import store
+from tasks.human_protocol import catch_plan, catch_tower, make_groups
+from tasks.stimuli import camera_distribution, dataset_fingerprint, read_dataset
+
+CATCH_SCHEMA = pa.schema([("scene_id", pa.string()), ("group", pa.int32()), ("n_blocks", pa.int8()),
+                          ("block_x", pa.list_(pa.float64())), ("block_y", pa.list_(pa.float64())),
+                          ("stable", pa.bool_()), ("visual_instability", pa.float64()), ("image_png", pa.binary())])
+
+
+@dataclass(frozen=True)
+class Design:
+    scene_ids: tuple  # every test image, dataset by dataset, in scene order
+    groups: tuple  # tuple of tuples of test scene ids
+    catches: tuple  # per group, its catch ids (stable ones first)
+    catch_stable: dict  # catch id -> True if stable
+    digest: str  # what the groups and catch trials depend on: a database is bound to one design
+
+    def trials(self, group: int) -> list[str]:
+        return list(self.groups[group]) + list(self.catches[group])
+
+
+def human_dir(cfg: Config) -> Path:
+    return Path(cfg.data_root) / "human"
+
+
+def db_path(cfg: Config) -> Path:
+    return Path(cfg.human.db) if cfg.human.db else human_dir(cfg) / "responses.sqlite"
+
+
+def responses_path(cfg: Config) -> Path:
+    return Path(cfg.human.responses) if cfg.human.responses else human_dir(cfg) / "human_responses.csv"
+
+
+def _check(cfg: Config) -> None:
+    h = cfg.human
+    if not h.datasets:
+        raise ConfigError("human.datasets: name at least one dataset (e.g. [test])")
+    if "train" in h.datasets:
+        raise ConfigError("human.datasets: 'train' is the CNN training pool, not a test set; choose test sets")
+    if len(set(h.datasets)) != len(h.datasets):
+        raise ConfigError(f"human.datasets: a dataset is named twice in {list(h.datasets)}")
+
+
+def build_design(cfg: Config) -> Design:
+    """Groups and catch ids from the config and the datasets' scene ids (no pixels read)."""
+    _check(cfg)
+    scene_ids = []
+    for name in cfg.human.datasets:
+        scene_ids += read_dataset(cfg, name, ["scene_id"]).column("scene_id").to_pylist()
+    groups = make_groups(scene_ids, cfg.human.group_size, cfg.seed)
+    plan = catch_plan(len(groups), cfg.human.catch_per_kind)
+    catches = tuple(tuple(cid for cid, g, _, _ in plan if g == gi) for gi in range(len(groups)))
+    recipe = {"seed": cfg.seed, "group_size": cfg.human.group_size, "catch_per_kind": cfg.human.catch_per_kind,
+              "datasets": {n: dataset_fingerprint(cfg, n) for n in cfg.human.datasets}}
+    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+    return Design(tuple(scene_ids), tuple(tuple(g) for g in groups), catches,
+                  {cid: stable for cid, _, _, stable in plan}, digest)
+
+
+def catch_file(cfg: Config, design: Design) -> Path:
+    recipe = {"design": design.digest, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render)}
+    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+    return human_dir(cfg) / f"catch-{digest}.parquet"
+
+
+def render_catches(cfg: Config, design: Design) -> pa.Table:
+    size, cams = cfg.world.block_size, camera_distribution(cfg)
+    rows = []
+    with TowerRenderer(size, cfg.render.shadows) as renderer:
+        for cid, g, k, stable in catch_plan(len(design.groups), cfg.human.catch_per_kind):
+            bx, by, direction = catch_tower(cfg.seed, g, k, stable, size=size)
+            # The overhang of an unstable catch is seen side-on; stable ones get the stimuli's camera.
+            cam = sample_camera(rng_for(cfg.seed, "human", "catch", g, k, "camera"), bx, by, cams, size,
+                                facing_across=None if stable else direction)
+            rgb = renderer.render(bx, by, cam, cfg.render.image_size)
+            rows.append({"scene_id": cid, "group": g, "n_blocks": len(bx), "block_x": bx.tolist(),
+                         "block_y": by.tolist(), "stable": stable, "visual_instability": visual_instability(bx, by),
+                         "image_png": encode_png(rgb)})
+    return pa.Table.from_pylist(rows, schema=CATCH_SCHEMA)
+
+
+def ensure_catches(cfg: Config, design: Design) -> Path:
+    path = catch_file(cfg, design)
+    if not path.exists():  # written whole or not at all (tasks.store), so an existing file is complete
+        store.write_parquet(render_catches(cfg, design), path)
+    return path
+
+
+def load_images(cfg: Config, design: Design) -> dict[str, bytes]:
+    """Every image the experiment shows, by scene or catch id: the server's in-memory index."""
+    images = {}
+    for name in cfg.human.datasets:
+        t = read_dataset(cfg, name, ["scene_id", "image_png"])
+        images.update(zip(t.column("scene_id").to_pylist(), t.column("image_png").to_pylist()))
+    t = pq.read_table(ensure_catches(cfg, design), columns=["scene_id", "image_png"])
+    images.update(zip(t.column("scene_id").to_pylist(), t.column("image_png").to_pylist()))
+    missing = [s for g in range(len(design.groups)) for s in design.trials(g) if s not in images]
+    if missing:
+        raise ConfigError(f"{len(missing)} trial images are missing (first: {missing[0]}); rerun make_stimuli")
+    return images

@@ -1,0 +1,72 @@
+"""From the experiment's database to the human-response file the analyses read (docs/human_data.md).
+
+The file is a CSV with the header `scene_id,n_responses,n_fall`: one row per image of the configured
+datasets, in dataset and scene order, counting only participants who finished their group and
+answered every catch trial correctly (n_responses may be 0 for a group nobody has done yet). Catch
+trials are not in it. Beside it, `<name>.summary.json` says who was excluded and why (by session
+number, not by platform id), and each group's progress. Both are written atomically.
+"""
+from __future__ import annotations
+
+import csv
+import io
+from collections import Counter
+from pathlib import Path
+
+from tasks import store
+from tasks.human_design import Design
+from tasks.human_protocol import count_responses, exclusion_reason
+from tasks.human_store import ResponseStore
+
+HEADER = ("scene_id", "n_responses", "n_fall")
+
+
+def summary_path(responses: Path) -> Path:
+    responses = Path(responses)
+    return responses.with_name(responses.stem + ".summary.json")
+
+
+def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted: int) -> dict:
+    """Write the response CSV and its summary; returns the summary."""
+    sessions = rs.sessions()
+    # Recomputed from the answers themselves (not the flag stored at finish): the answers are the record.
+    judged = [(s["order"], s["answers"], exclusion_reason(s["order"], s["answers"], design.catch_stable))
+              for s in sessions]
+    rows = count_responses(design.scene_ids, judged)
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(HEADER)
+    w.writerows(rows)
+    store.write_text(out.getvalue(), responses)
+
+    n_groups = len(design.groups)
+    valid = Counter(s["group"] for s, (_, _, reason) in zip(sessions, judged) if reason is None)
+    excluded = [{"session": s["session"], "group": s["group"], "reason": reason}
+                for s, (_, _, reason) in zip(sessions, judged) if reason is not None]
+    summary = {
+        "responses_file": str(responses), "design": design.digest,
+        "n_sessions": len(sessions), "n_valid": len(sessions) - len(excluded), "n_excluded": len(excluded),
+        "excluded_by_kind": dict(Counter(e["reason"].split(":")[0] for e in excluded)),
+        "excluded": excluded,
+        "groups": [{"group": g, "valid": valid[g], "wanted": wanted} for g in range(n_groups)],
+        "groups_complete": sum(valid[g] >= wanted for g in range(n_groups)), "n_groups": n_groups,
+        "n_scenes": len(rows), "n_scenes_judged": sum(n > 0 for _, n, _ in rows),
+    }
+    store.write_json(summary, summary_path(responses))
+    return summary
+
+
+def read_responses(path: Path) -> list[tuple[str, int, int]]:
+    """The human-response file as (scene_id, n_responses, n_fall) rows, checked."""
+    with open(path, newline="") as f:
+        r = csv.reader(f)
+        header = tuple(next(r, ()))
+        if header != HEADER:
+            raise ValueError(f"{path}: header must be {','.join(HEADER)}, got {','.join(header)}")
+        rows = []
+        for i, (sid, n, k) in enumerate(r, start=2):
+            n, k = int(n), int(k)
+            if not 0 <= k <= n:
+                raise ValueError(f"{path} line {i}: need 0 <= n_fall <= n_responses, got {n}, {k}")
+            rows.append((sid, n, k))
+    return rows

@@ -1,0 +1,195 @@
+"""Every session and answer of the behavioural experiment, in one SQLite file.
+
+Durability: WAL journal with synchronous=FULL, and each answer's transaction is committed before the
+server acknowledges it, so an acknowledged answer survives a crash of the server or the machine.
+All SQL is parameterised. Session tokens are stored only as SHA-256 hashes: a copy of the database
+does not let anyone answer as a participant. One lock serialises the (tiny) transactions, which also
+makes group assignment race-free.
+"""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import secrets
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+from conf import ConfigError
+from ipe.seeding import derive_seed
+from tasks.human_design import Design
+from tasks.human_protocol import (DuplicateError, ProtocolError, SessionError, exclusion_reason, pick_group,
+                                  trial_order, validate_answer, validate_participant_id, validate_position,
+                                  validate_rt)
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS sessions (
+    id INTEGER PRIMARY KEY,
+    participant_id TEXT NOT NULL,
+    token_hash TEXT NOT NULL UNIQUE,
+    group_index INTEGER NOT NULL,
+    trial_order TEXT NOT NULL,
+    started REAL NOT NULL,
+    last_seen REAL NOT NULL,
+    finished REAL,
+    completion_code TEXT UNIQUE,
+    exclusion TEXT,
+    UNIQUE (participant_id, group_index)
+);
+CREATE TABLE IF NOT EXISTS answers (
+    session_id INTEGER NOT NULL REFERENCES sessions(id),
+    position INTEGER NOT NULL,
+    trial_id TEXT NOT NULL,
+    answer TEXT NOT NULL CHECK (answer IN ('fall', 'stand')),
+    rt_ms INTEGER,
+    answered REAL NOT NULL,
+    PRIMARY KEY (session_id, position)
+);
+"""
+
+
+def _hash(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+class ResponseStore:
+    def __init__(self, path: Path, design: Design, seed: int, timeout_s: float = 3600.0):
+        self.path, self.design, self.seed, self.timeout_s = Path(path), design, seed, timeout_s
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT) below.
+        self.db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=FULL")
+        self.db.execute("PRAGMA foreign_keys=ON")
+        self.db.executescript(SCHEMA)
+        with self._tx():
+            found = self.db.execute("SELECT value FROM meta WHERE key='design'").fetchone()
+            if found is None:
+                self.db.execute("INSERT INTO meta VALUES ('design', ?)", (design.digest,))
+                self.db.execute("INSERT INTO meta VALUES ('image_secret', ?)", (secrets.token_hex(16),))
+            elif found[0] != design.digest:
+                raise ConfigError(f"{self.path} holds responses to another design (digest {found[0]}, this config "
+                                  f"gives {design.digest}): choose another human.db= or data_root=")
+        self.image_secret = self.db.execute("SELECT value FROM meta WHERE key='image_secret'").fetchone()[0]
+
+    def close(self):
+        self.db.close()
+
+    def _tx(self):
+        store = self
+
+        class Tx:  # one lock, one immediate transaction: committed on success, rolled back on error
+            def __enter__(self):
+                store._lock.acquire()
+                store.db.execute("BEGIN IMMEDIATE")
+
+            def __exit__(self, exc_type, *_):
+                try:
+                    store.db.execute("ROLLBACK" if exc_type else "COMMIT")
+                finally:
+                    store._lock.release()
+        return Tx()
+
+    def image_key(self, trial_id: str) -> str:
+        """An opaque image name: a participant cannot tell a catch trial or a scene id from its URL."""
+        return hmac.new(self.image_secret.encode(), trial_id.encode(), "sha256").hexdigest()[:24]
+
+    # -------------------------------------------------------------- participants
+
+    def _loads(self, now: float) -> tuple[list[int], list[int]]:
+        n = len(self.design.groups)
+        done, busy = [0] * n, [0] * n
+        for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NOT NULL "
+                                    "AND exclusion IS NULL GROUP BY group_index"):
+            done[g] = c
+        for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NULL "
+                                    "AND last_seen > ? GROUP BY group_index", (now - self.timeout_s,)):
+            busy[g] = c
+        return done, busy
+
+    def start(self, participant_id, wanted: int, now: float | None = None) -> tuple[str, dict]:
+        """A new session on the least-complete group this participant has not done: (token, state)."""
+        pid = validate_participant_id(participant_id)
+        now = time.time() if now is None else now
+        with self._tx():
+            taken = {g for (g,) in self.db.execute("SELECT group_index FROM sessions WHERE participant_id=?", (pid,))}
+            g = pick_group(*self._loads(now), wanted, taken)
+            if g is None:
+                raise DuplicateError("there is no group left for this participant id: thank you, you are done"
+                                     if taken else "the experiment has all the responses it needs: thank you")
+            order = trial_order(self.design.groups[g], self.design.catches[g],
+                                derive_seed(self.seed, "human", "order", pid, g))
+            token = secrets.token_urlsafe(32)
+            self.db.execute("INSERT INTO sessions (participant_id, token_hash, group_index, trial_order, started, "
+                            "last_seen) VALUES (?, ?, ?, ?, ?, ?)", (pid, _hash(token), g, json.dumps(order), now, now))
+        return token, self.state(token)
+
+    def _session(self, token):
+        if not isinstance(token, str) or not 20 <= len(token) <= 100:
+            raise SessionError("no such session: start again from the experiment's link")
+        row = self.db.execute("SELECT id, group_index, trial_order, finished, completion_code FROM sessions "
+                              "WHERE token_hash=?", (_hash(token),)).fetchone()
+        if row is None:
+            raise SessionError("no such session: start again from the experiment's link")
+        sid, g, order, finished, code = row
+        n_answered = self.db.execute("SELECT COUNT(*) FROM answers WHERE session_id=?", (sid,)).fetchone()[0]
+        return sid, g, json.loads(order), finished, code, n_answered
+
+    def state(self, token) -> dict:
+        """What the page needs to show the session, also after a reload or a server restart."""
+        with self._lock:
+            _, g, order, finished, code, n_answered = self._session(token)
+        return {"group": g, "n_trials": len(order), "next": n_answered,
+                "images": [f"/img/{self.image_key(t)}.png" for t in order],
+                "done": finished is not None, "completion_code": code}
+
+    def answer(self, token, position, answer, rt_ms=None, now: float | None = None) -> dict:
+        """Record one answer (committed when this returns); the last one finishes the session."""
+        answer, rt_ms = validate_answer(answer), validate_rt(rt_ms)
+        now = time.time() if now is None else now
+        with self._tx():
+            sid, g, order, finished, code, n_answered = self._session(token)
+            if finished is not None:
+                raise DuplicateError("this group is already finished; answers cannot be changed")
+            position = validate_position(position, n_answered, len(order))
+            self.db.execute("INSERT INTO answers VALUES (?, ?, ?, ?, ?, ?)",
+                            (sid, position, order[position], answer, rt_ms, now))
+            self.db.execute("UPDATE sessions SET last_seen=? WHERE id=?", (now, sid))
+            if position == len(order) - 1:
+                answers = self._answers(sid)
+                reason = exclusion_reason(order, answers, self.design.catch_stable)
+                code = "PHYS-" + secrets.token_hex(5).upper()
+                self.db.execute("UPDATE sessions SET finished=?, completion_code=?, exclusion=? WHERE id=?",
+                                (now, code, reason, sid))
+        return {"next": position + 1, "done": code is not None, "completion_code": code}
+
+    def _answers(self, sid: int) -> dict[int, str]:
+        return dict(self.db.execute("SELECT position, answer FROM answers WHERE session_id=?", (sid,)))
+
+    # -------------------------------------------------------------- the operator's views
+
+    def progress(self, wanted: int, now: float | None = None) -> list[dict]:
+        now = time.time() if now is None else now
+        with self._lock:
+            done, busy = self._loads(now)
+            excluded = [0] * len(done)
+            for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE exclusion IS NOT NULL "
+                                        "GROUP BY group_index"):
+                excluded[g] = c
+        return [{"group": g, "valid": done[g], "excluded": excluded[g], "in_progress": busy[g], "wanted": wanted}
+                for g in range(len(done))]
+
+    def sessions(self) -> list[dict]:
+        """Every session with its answers by position (for the export)."""
+        with self._lock:
+            rows = self.db.execute("SELECT id, participant_id, group_index, trial_order, finished FROM sessions "
+                                   "ORDER BY id").fetchall()
+            return [{"session": sid, "participant_id": pid, "group": g, "order": json.loads(order),
+                     "finished": fin is not None, "answers": self._answers(sid)} for sid, pid, g, order, fin in rows]
+
+
+__all__ = ["ResponseStore", "ProtocolError", "SessionError", "DuplicateError"]

@@ -1,0 +1,114 @@
+// The participant's page: instructions, then one group of trials, then the completion code.
+// The session token lives in sessionStorage, so a reload (or a server restart) resumes the session.
+"use strict";
+(function () {
+  const $ = (id) => document.getElementById(id);
+  const KEYS = { f: "fall", j: "stand" };
+  const BLANK_MS = 200; // a short blank between pictures, so one does not run into the next
+  let session = null;   // {token, images, next, n_trials}
+  let shownAt = 0, busy = false;
+
+  function show(id) {
+    for (const s of ["intro", "trial", "done"]) $(s).hidden = s !== id;
+  }
+  function message(text) {
+    $("message").textContent = text || "";
+    $("message").hidden = !text;
+  }
+  async function post(path, body) {
+    const r = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
+                                  body: JSON.stringify(body) });
+    const data = await r.json().catch(() => ({ error: "the server did not answer properly" }));
+    if (!r.ok) throw Object.assign(new Error(data.error || ("error " + r.status)), { status: r.status });
+    return data;
+  }
+  function finish(code) {
+    $("completion-code").textContent = code;
+    sessionStorage.removeItem("token");
+    session = null;
+    show("done");
+  }
+  function showTrial() {
+    if (session.next >= session.n_trials) return;
+    const img = $("stimulus");
+    img.classList.add("blank");
+    $("progress").textContent = "Picture " + (session.next + 1) + " of " + session.n_trials;
+    setButtons(false);
+    img.onload = () => setTimeout(() => {
+      img.classList.remove("blank");
+      shownAt = performance.now();
+      setButtons(true);
+      busy = false;
+    }, BLANK_MS);
+    img.onerror = () => message("The picture did not load: please reload the page.");
+    img.src = session.images[session.next];
+    if (session.next + 1 < session.n_trials) new Image().src = session.images[session.next + 1]; // preload
+  }
+  function setButtons(on) {
+    $("btn-fall").disabled = !on;
+    $("btn-stand").disabled = !on;
+    document.body.dataset.ready = on ? "1" : "0"; // lets tests (and people) see when a picture is up
+  }
+  async function answer(value) {
+    if (!session || busy || $("trial").hidden || $("btn-fall").disabled) return;
+    busy = true;
+    setButtons(false);
+    try {
+      const r = await post("/api/answer", { token: session.token, position: session.next, answer: value,
+                                            rt_ms: Math.round(performance.now() - shownAt) });
+      message("");
+      if (r.done) return finish(r.completion_code);
+      session.next = r.next;
+      showTrial();
+    } catch (e) {
+      message(e.message);
+      if (e.status === 409 || e.status === 403) return resume();
+      busy = false;
+      setButtons(true);
+    }
+  }
+  function begin(token, state) {
+    sessionStorage.setItem("token", token);
+    session = Object.assign({ token }, state);
+    if (state.done) return finish(state.completion_code);
+    show("trial");
+    showTrial();
+  }
+  async function resume() {
+    const token = sessionStorage.getItem("token");
+    if (!token) return false;
+    try {
+      begin(token, await post("/api/state", { token }));
+      return true;
+    } catch (e) {
+      sessionStorage.removeItem("token");
+      show("intro");
+      return false;
+    }
+  }
+
+  document.addEventListener("DOMContentLoaded", async () => {
+    const q = new URLSearchParams(location.search);
+    const id = q.get("workerId") || q.get("PROLIFIC_PID") || q.get("participant") || "";
+    if (id) $("participant-id").value = id;
+    $("start-form").addEventListener("submit", async (ev) => {
+      ev.preventDefault();
+      $("start").disabled = true;
+      try {
+        const r = await post("/api/start", { participant_id: $("participant-id").value.trim() });
+        message("");
+        begin(r.token, r);
+      } catch (e) {
+        message(e.message);
+      } finally {
+        $("start").disabled = false;
+      }
+    });
+    for (const b of [$("btn-fall"), $("btn-stand")]) b.addEventListener("click", () => answer(b.dataset.answer));
+    document.addEventListener("keydown", (ev) => {
+      const v = KEYS[ev.key.toLowerCase()];
+      if (v && !ev.repeat && !ev.ctrlKey && !ev.metaKey && !ev.altKey) answer(v);
+    });
+    await resume();
+  });
+})();

@@ -1,0 +1,219 @@
+"""The behavioural experiment's rules: grouping, catch trials, exclusion, assignment, validation, and the
+answer store on a real SQLite file (including a real crash of a writing process)."""
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from tasks.human_design import Design
+from tasks.human_export import export_responses, read_responses, summary_path
+from tasks.human_protocol import (DuplicateError, ProtocolError, SessionError, catch_plan, catch_tower,
+                                  count_responses, exclusion_reason, is_clear_catch, make_groups, pick_group,
+                                  trial_order, validate_answer, validate_participant_id, validate_position,
+                                  validate_rt)
+from tasks.human_store import ResponseStore
+
+IDS = [f"test-{i:06d}" for i in range(25)]
+
+
+def toy_design(ids=IDS, group_size=10, per_kind=2, seed=7) -> Design:
+    groups = make_groups(ids, group_size, seed)
+    plan = catch_plan(len(groups), per_kind)
+    catches = tuple(tuple(c for c, g, _, _ in plan if g == gi) for gi in range(len(groups)))
+    return Design(tuple(ids), tuple(tuple(g) for g in groups), catches, {c: s for c, _, _, s in plan}, "toy")
+
+
+def correct(design, trial):
+    return "stand" if design.catch_stable[trial] else "fall"
+
+
+# ------------------------------------------------------------------ grouping and catch trials
+
+def test_groups_cover_every_image_once_seeded_and_order_free():
+    g = make_groups(IDS, 10, seed=1)
+    assert [len(x) for x in g] == [10, 10, 5]  # the remainder is one smaller group
+    assert sorted(s for grp in g for s in grp) == IDS
+    assert make_groups(IDS[::-1], 10, seed=1) == g  # input order does not matter
+    assert make_groups(IDS, 10, seed=2) != g
+    assert g[0] != sorted(g[0]) or g[1] != sorted(g[1])  # shuffled, not cut in order
+    with pytest.raises(ProtocolError, match="unique"):
+        make_groups(IDS + IDS[:1], 10, 1)
+
+
+def test_catch_towers_are_clearly_stable_or_clearly_unstable():
+    plan = catch_plan(30, 2)
+    assert len(plan) == 120 and sum(s for *_, s in plan) == 60
+    for cid, g, k, stable in plan:
+        bx, by, _ = catch_tower(2016, g, k, stable)
+        assert is_clear_catch(bx, by, stable), cid
+        assert len(bx) == 4 and bx[0] == 0 and by[0] == 0
+    a = catch_tower(2016, 3, 2, False)
+    b = catch_tower(2016, 3, 2, False)
+    assert np.array_equal(a[0], b[0])  # seeded: the same trial every time
+    assert not np.array_equal(a[0], catch_tower(2016, 4, 2, False)[0])  # a group's own towers
+
+
+def test_trial_order_is_a_permutation_of_the_group_per_session():
+    d = toy_design()
+    o1, o2 = trial_order(d.groups[0], d.catches[0], 1), trial_order(d.groups[0], d.catches[0], 2)
+    assert sorted(o1) == sorted(d.trials(0)) and len(o1) == 14
+    assert o1 != o2 and o1 == trial_order(d.groups[0], d.catches[0], 1)
+
+
+# ------------------------------------------------------------------ validation and exclusion
+
+@pytest.mark.parametrize("bad", ["", " ", "a" * 65, "x;DROP TABLE", "../etc", "a b", "é", None, 5, ["A1"]])
+def test_bad_participant_ids_are_refused(bad):
+    with pytest.raises(ProtocolError, match="participant id"):
+        validate_participant_id(bad)
+
+
+def test_answers_positions_and_times_are_validated():
+    assert validate_participant_id(" A3X_9-k ") == "A3X_9-k"
+    assert validate_answer("fall") == "fall"
+    for bad in ("FALL", "maybe", 1, None):
+        with pytest.raises(ProtocolError, match="answer"):
+            validate_answer(bad)
+    assert validate_position(3, 3, 14) == 3
+    with pytest.raises(DuplicateError, match="already answered"):
+        validate_position(2, 3, 14)
+    with pytest.raises(ProtocolError, match="not answered yet"):
+        validate_position(5, 3, 14)
+    for bad in (-1, 14, "3", 3.0, True):
+        with pytest.raises(ProtocolError, match="position"):
+            validate_position(bad, 3, 14)
+    assert validate_rt(812.4) == 812 and validate_rt(None) is None
+    with pytest.raises(ProtocolError, match="rt_ms"):
+        validate_rt(-5)
+
+
+def test_exclusion_needs_every_catch_trial_right_and_a_finished_group():
+    d = toy_design()
+    order = d.trials(0)
+    good = {i: (correct(d, t) if t in d.catch_stable else "fall") for i, t in enumerate(order)}
+    assert exclusion_reason(order, good, d.catch_stable) is None
+    one_wrong = dict(good)
+    pos = order.index(d.catches[0][0])  # a stable catch answered "fall"
+    one_wrong[pos] = "fall"
+    assert exclusion_reason(order, one_wrong, d.catch_stable) == f"catch trials failed: 1 of 4 wrong ({order[pos]})"
+    partial = {i: a for i, a in good.items() if i < 9}
+    assert exclusion_reason(order, partial, d.catch_stable) == "unfinished: 9 of 14 trials answered"
+    rows = count_responses(d.scene_ids, [(order, good, None), (order, one_wrong, "x"), (order, partial, "y")])
+    by = {s: (n, k) for s, n, k in rows}
+    assert all(by[s] == (1, 1) for s in d.groups[0]) and all(by[s] == (0, 0) for s in d.groups[1])
+
+
+def test_pick_group_fills_the_least_complete_group_first():
+    assert pick_group([3, 1, 2], [0, 0, 0], 80) == 1
+    assert pick_group([3, 1, 2], [0, 2, 0], 80) == 2  # sessions under way count
+    assert pick_group([3, 1, 1], [0, 0, 0], 80) == 1  # ties: lowest index
+    assert pick_group([3, 1, 2], [0, 0, 0], 80, taken={1}) == 2
+    assert pick_group([80, 80], [0, 0], 80) is None  # all full
+    assert pick_group([80, 5], [0, 0], 80, taken={1}) is None
+
+
+# ------------------------------------------------------------------ the store on a real SQLite file
+
+def run_group(rs, design, pid, wanted=3, wrong_catch=False, fall=lambda t: True):
+    token, st = rs.start(pid, wanted)
+    order = _order(rs, token)
+    for pos, t in enumerate(order):
+        if t in design.catch_stable:
+            a = correct(design, t)
+            if wrong_catch and design.catch_stable[t]:
+                a = "fall"
+        else:
+            a = "fall" if fall(t) else "stand"
+        r = rs.answer(token, pos, a, 500)
+    return token, st["group"], r
+
+
+def _order(rs, token):
+    with rs._lock:
+        return rs._session(token)[2]
+
+
+def test_store_balances_groups_and_refuses_duplicates(tmp_path):
+    d = toy_design()
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    groups = [run_group(rs, d, f"W{i}")[1] for i in range(6)]
+    assert sorted(groups) == [0, 0, 1, 1, 2, 2]  # least-complete first: balanced counts
+    token, g, r = run_group(rs, d, "W6")
+    assert r["done"] and r["completion_code"].startswith("PHYS-") and r["next"] == 14
+    with pytest.raises(DuplicateError, match="finished"):
+        rs.answer(token, 13, "fall")
+    # the same participant never gets a group twice, and is turned away once all are done
+    seen = {g} | {run_group(rs, d, "W6")[1], run_group(rs, d, "W6")[1]}
+    assert seen == {0, 1, 2}
+    with pytest.raises(DuplicateError, match="no group left"):
+        rs.start("W6", 3)
+
+
+def test_answers_are_bound_to_the_session_token(tmp_path):
+    d = toy_design()
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    ta, _ = rs.start("alice", 80)
+    tb, _ = rs.start("bob", 80)
+    rs.answer(ta, 0, "fall")
+    with pytest.raises(DuplicateError, match="already answered"):
+        rs.answer(ta, 0, "stand")  # the same trial twice
+    with pytest.raises(ProtocolError, match="not answered yet"):
+        rs.answer(ta, 5, "stand")
+    with pytest.raises(SessionError):
+        rs.answer("x" * 43, 0, "fall")  # a made-up token
+    with pytest.raises(SessionError):
+        rs.answer(None, 0, "fall")
+    rs.answer(tb, 0, "stand")  # bob's token answers bob's trial 0 only
+    assert rs.state(ta)["next"] == 1 and rs.state(tb)["next"] == 1
+    row = rs.db.execute("SELECT token_hash FROM sessions WHERE participant_id='alice'").fetchone()
+    assert ta not in row[0]  # only a hash is stored
+
+
+def test_exclusions_and_export(tmp_path):
+    d = toy_design()
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    run_group(rs, d, "good", fall=lambda t: int(t[-1]) % 2 == 0)
+    run_group(rs, d, "bad", wrong_catch=True)
+    rs.start("quitter", 80)
+    s = export_responses(rs, d, tmp_path / "out" / "human.csv", wanted=80)
+    assert (s["n_sessions"], s["n_valid"], s["n_excluded"]) == (3, 1, 2)
+    assert s["excluded_by_kind"] == {"catch trials failed": 1, "unfinished": 1}
+    assert "good" not in str(s) and "bad" not in str(s["excluded"])  # platform ids stay in the database
+    rows = read_responses(tmp_path / "out" / "human.csv")
+    assert [r[0] for r in rows] == list(d.scene_ids) and summary_path(tmp_path / "out" / "human.csv").exists()
+    g = rs.sessions()[0]["group"]
+    for sid, n, k in rows:
+        assert (n, k) == ((1, int(int(sid[-1]) % 2 == 0)) if sid in d.groups[g] else (0, 0))
+
+
+def test_another_design_is_refused(tmp_path):
+    from conf import ConfigError
+    ResponseStore(tmp_path / "r.sqlite", toy_design(), seed=7).close()
+    other = toy_design(seed=8)
+    other = Design(other.scene_ids, other.groups, other.catches, other.catch_stable, "other")
+    with pytest.raises(ConfigError, match="another design"):
+        ResponseStore(tmp_path / "r.sqlite", other, seed=7)
+
+
+def test_an_acknowledged_answer_survives_a_crash(tmp_path):
+    """A real process answers, then dies without closing anything; the answer is there afterwards."""
+    code = textwrap.dedent(f"""
+        import os, sys
+        sys.path.insert(0, {str(tmp_path)!r})
+        from tasks.human_store import ResponseStore
+        sys.path.insert(0, {str(__file__.rsplit('/', 1)[0])!r})
+        from test_human_protocol import toy_design
+        rs = ResponseStore({str(tmp_path / 'r.sqlite')!r}, toy_design(), seed=7)
+        token, _ = rs.start("crashy", 80)
+        rs.answer(token, 0, "stand", 100)
+        print(token, flush=True)
+        os._exit(9)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 9, p.stderr
+    token = p.stdout.strip()
+    rs = ResponseStore(tmp_path / "r.sqlite", toy_design(), seed=7)
+    assert rs.state(token)["next"] == 1
+    assert rs.sessions()[0]["answers"] == {0: "stand"}
