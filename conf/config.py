@@ -113,6 +113,13 @@ class VisionConf:
     blur_sigma: float = _f(2.0, "width of the Gaussian blur on observed and rendered masks, pixels", min=0.0)
     min_blocks: int = _f(2, "fewest blocks a hypothesis may have", min=1)
     max_blocks: int = _f(6, "most blocks a hypothesis may have", min=1)
+    pixel_sd: float = _f(0.05, "likelihood noise sd on blurred mask values (smaller: sharper posterior)",
+                         min=0.0, min_exclusive=True)
+    prior_sd: float = _f(0.3, "tower prior: sd (m) of each block's offset from the block below, per axis",
+                         min=0.0, min_exclusive=True)
+    anneal_steps: int = _f(500, "burn-in steps over which the likelihood is tempered from 0.05 to 1 "
+                           "(helps the chain find the mode; samples are kept only after burn_in)", min=0)
+    scenes_per_task: int = _f(64, "scenes per Ray task; their chains run together in one batch", min=1)
 
 
 @dataclass(frozen=True)

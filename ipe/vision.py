@@ -1,0 +1,184 @@
+"""The IPE's Bayesian vision: infer the tower (block positions and number of blocks) from three views.
+
+Observation model (Battaglia et al. 2013, as Zhang et al. 2016 use it): each view's block mask at the
+working resolution, blurred with a Gaussian kernel of width blur_sigma pixels; a hypothesis is
+rendered the same way and the log-likelihood is -sum over views and pixels of
+(blur(hypothesis) - blur(observation))^2 / (2 pixel_sd^2). The observed mask is read from the RGB
+stimulus by colour alone (blocks are saturated, floor and sky grey), never from hidden ground truth.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ipe.camera import Camera
+from ipe.mh import ChainResult, Proposals, TowerPrior, run_chains
+from ipe.silhouette import SilhouetteRenderer, pooled_offsets
+
+# Block pixels have max - min channel >= 84 (darkest shaded face) and floor and sky <= 8 in every
+# render measured (30 towers x 3 views x 64 and 128 px), so any threshold in between separates them.
+SATURATION_THRESHOLD = 40
+
+
+class ObservationError(ValueError):
+    """An input image that cannot be read as an observation; the message names what is wrong."""
+
+
+def block_mask_from_rgb(rgb: np.ndarray) -> np.ndarray:
+    """Block mask (H, W) bool of an RGB image (H, W, 3) uint8: the clearly coloured pixels."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ObservationError(f"expected an RGB image (H, W, 3), got shape {rgb.shape}")
+    f = rgb.astype(np.int16)
+    return (f.max(-1) - f.min(-1)) >= SATURATION_THRESHOLD
+
+
+def observation_from_rgb(views: list, resolution: int, names=None, expected_size: int | None = None) -> np.ndarray:
+    """Block coverage (V, res, res) float32 in [0, 1] from V RGB views of equal, square size.
+
+    A view of side k * resolution is masked at its own size and averaged over k x k pixel blocks: the
+    block's centre is the sample point of the working-resolution pixel, so the coverage is centred
+    where the hypothesis renderer samples."""
+    out = []
+    for v, rgb in enumerate(views):
+        view = names[v] if names else f"view {v}"
+        if rgb is None:
+            raise ObservationError(f"{view} is missing")
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[0] != rgb.shape[1] or rgb.shape[2] != 3:
+            raise ObservationError(f"{view}: expected a square RGB image, got shape {rgb.shape}")
+        side = rgb.shape[0]
+        if expected_size is not None and side != expected_size:
+            raise ObservationError(f"{view}: image is {side} x {side} px, expected {expected_size} x {expected_size}")
+        if side % resolution:
+            raise ObservationError(f"{view}: size {side} px is not a multiple of the working "
+                                   f"resolution {resolution} px")
+        if v and side != out_side:
+            raise ObservationError(f"{view}: size {side} px differs from the first view's {out_side} px")
+        out_side = side
+        k = side // resolution
+        mask = block_mask_from_rgb(rgb).astype(np.float32)
+        out.append(mask.reshape(resolution, k, resolution, k).mean(axis=(1, 3)))
+    return np.stack(out)
+
+
+def blur_matrix(width: int, sigma: float) -> np.ndarray:
+    """K (W, W) with K @ img @ K.T = img convolved with a Gaussian of sd sigma px (zero outside)."""
+    if sigma == 0:
+        return np.eye(width, dtype=np.float32)
+    i = np.arange(width)
+    d = i[:, None] - i[None, :]
+    half = int(np.ceil(4 * sigma))
+    z = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2).sum()
+    # truncated at 4 sigma: the far tail would be float32 denormals, which slow BLAS tenfold
+    g = np.where(np.abs(d) <= half, np.exp(-0.5 * (d / sigma) ** 2), 0.0)
+    return (g / z).astype(np.float32)
+
+
+def blur(masks: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Blur (..., W, W) masks with the separable kernel matrix K."""
+    return K @ masks.astype(np.float32) @ K.T
+
+
+class TowerLikelihood:
+    """log p(observations | tower) for C chains at once, chain c seeing observation c (V, W, W)."""
+
+    def __init__(self, renderer: SilhouetteRenderer, observations: np.ndarray, blur_sigma: float,
+                 pixel_sd: float):
+        obs = np.asarray(observations, np.float32)
+        if obs.ndim != 4 or obs.shape[1:] != (renderer.n_views, renderer.width, renderer.width):
+            raise ObservationError(f"observations: expected (C, {renderer.n_views}, {renderer.width}, "
+                                   f"{renderer.width}), got {obs.shape}")
+        self.renderer, self.pixel_sd = renderer, float(pixel_sd)
+        self.K = blur_matrix(renderer.width, blur_sigma)
+        self.half = int(np.ceil(4 * blur_sigma))  # the kernel's reach
+        self.obs_blur = blur(obs, self.K)
+        # integral image of obs_blur^2 per chain: the observation's squared sum over any rectangle
+        sq = (self.obs_blur.astype(np.float64) ** 2).sum(1)
+        self._integral = np.zeros((sq.shape[0], sq.shape[1] + 1, sq.shape[2] + 1))
+        self._integral[:, 1:, 1:] = sq.cumsum(1).cumsum(2)
+
+    def _obs_sq_outside(self, r0, r1, c0, c1) -> np.ndarray:
+        I = self._integral
+        inside = I[:, r1, c1] - I[:, r0, c1] - I[:, r1, c0] + I[:, r0, c0]
+        return I[:, -1, -1] - inside
+
+    def __call__(self, X: np.ndarray, n: np.ndarray) -> np.ndarray:
+        masks = self.renderer.render(X[..., 0], X[..., 1], n)
+        W, h = self.renderer.width, self.half
+        ra, rb, ca, cb = self.renderer.extent
+        # The hypothesis is zero outside the crop, so its blur is zero outside the crop grown by the
+        # kernel's reach: blur just that, and take the observation's part outside from the integral.
+        ea, eb, fa, fb = max(0, ra - h), min(W, rb + h), max(0, ca - h), min(W, cb + h)
+        crop = masks[:, :, ra:rb, ca:cb].astype(np.float32)
+        bh = self.K[ea:eb, ra:rb] @ crop @ self.K[fa:fb, ca:cb].T
+        r = (bh - self.obs_blur[:, :, ea:eb, fa:fb]).reshape(len(X), -1)
+        sse = np.einsum("ij,ij->i", r, r) + self._obs_sq_outside(ea, eb, fa, fb)
+        return -0.5 * sse / self.pixel_sd ** 2
+
+
+@dataclass(frozen=True)
+class VisionParams:
+    """Plain values of the vision's settings (the Ray layer fills them from conf.VisionConf)."""
+    steps: int = 5000
+    burn_in: int = 1000
+    thin: int = 50
+    resolution: int = 64
+    blur_sigma: float = 2.0
+    pixel_sd: float = 0.05
+    prior_sd: float = 0.3
+    min_blocks: int = 2
+    max_blocks: int = 6
+    anneal_steps: int = 500
+    view_size: int | None = None  # the side the input views must have (None: any multiple of resolution)
+    pool: int = 2  # input side / resolution: the hypotheses are sampled where the pooled pixels are centred
+
+    def prior(self) -> TowerPrior:
+        return TowerPrior(self.prior_sd, self.min_blocks, self.max_blocks)
+
+
+def initial_states(like: TowerLikelihood, prior: TowerPrior) -> tuple[np.ndarray, np.ndarray]:
+    """Each chain starts from the straight stack (all blocks at the origin) whose height fits best."""
+    C, M = like.obs_blur.shape[0], prior.max_blocks
+    X = np.zeros((C, M, 2))
+    best_n, best_ll = np.full(C, prior.min_blocks), np.full(C, -np.inf)
+    for n in range(prior.min_blocks, prior.max_blocks + 1):
+        ll = like(X, np.full(C, n))
+        better = ll > best_ll
+        best_n[better], best_ll[better] = n, ll[better]
+    return X, best_n
+
+
+def infer_towers(observations: np.ndarray, cams: list[Camera], params: VisionParams,
+                 rngs, proposals: Proposals = Proposals(), block_size: float = 1.0) -> ChainResult:
+    """Posterior samples of the towers behind C observations (C, V, res, res), one chain each, chain c
+    drawing from rngs[c]."""
+    col, row = pooled_offsets(params.pool)
+    renderer = SilhouetteRenderer(cams, params.resolution, size=block_size, col_offset=col, row_offset=row)
+    like = TowerLikelihood(renderer, observations, params.blur_sigma, params.pixel_sd)
+    prior = params.prior()
+    X0, n0 = initial_states(like, prior)
+    return run_chains(like, X0, n0, params.steps, rngs, prior, proposals, burn_in=params.burn_in,
+                      thin=params.thin, anneal_steps=min(params.anneal_steps, params.burn_in))
+
+
+def infer_tower(views: list, cams: list[Camera], params: VisionParams, rng: np.random.Generator,
+                proposals: Proposals = Proposals()) -> ChainResult:
+    """One scene from its RGB views (a chain batch of one)."""
+    obs = observation_from_rgb(views, params.resolution)
+    if np.asarray(views[0]).shape[0] != params.pool * params.resolution:
+        raise ObservationError(f"views are {np.asarray(views[0]).shape[0]} px: params.pool = {params.pool} "
+                               f"expects {params.pool * params.resolution} px")
+    return infer_towers(obs[None], cams, params, [rng], proposals)
+
+
+def posterior_mean(result: ChainResult, c: int, n_blocks: int) -> np.ndarray | None:
+    """Mean (n_blocks, 2) of chain c's samples that have n_blocks blocks (None if there are none)."""
+    sel = result.n[c] == n_blocks
+    return result.X[c, sel, :n_blocks].mean(0) if sel.any() else None
+
+
+def posterior_n(result: ChainResult, c: int) -> int:
+    """The most frequent number of blocks among chain c's samples."""
+    return int(np.bincount(result.n[c]).argmax())
