@@ -1,0 +1,199 @@
+"""The web experiment end to end: the real flow serves it, a real headless chromium (Debian's, driven by
+Playwright) completes a group as a participant would, then the export's counts are checked; the
+server's refusals are checked over real HTTP. CI needs `apt-get install -y chromium`."""
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from conf import config_from_argv
+from tasks.human_design import build_design, db_path, responses_path
+from tasks.human_export import read_responses, summary_path
+from tasks.human_store import ResponseStore
+from tasks.stimuli import ensure_datasets, read_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "flows"))
+import human_experiment  # noqa: E402
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+ADMIN = "test-admin-token-123"
+SMALL = ["stimuli.datasets=[test]", "stimuli.n_test=10", "stimuli.chunk_size=10", "render.image_size=64",
+         "render.view_size=32", f"human.admin_token={ADMIN}"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory, ray_session):
+    root = tmp_path_factory.mktemp("human")
+    port = free_port()
+    args = [f"data_root={root}", *SMALL, f"human.port={port}"]
+    cfg = config_from_argv(args)
+    ensure_datasets(cfg, ["test"], progress=False)
+    proc = subprocess.Popen([sys.executable, str(ROOT / "flows" / "human_experiment.py"), "serve", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines, deadline = [], time.time() + 60
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line.startswith("admin:"):
+            break
+    base = f"http://127.0.0.1:{port}"
+    for _ in range(100):  # the line is printed just before uvicorn binds
+        try:
+            urllib.request.urlopen(base + "/", timeout=2)
+            break
+        except OSError:
+            time.sleep(0.1)
+    else:
+        proc.kill()
+        pytest.fail("the experiment server did not start:\n" + "".join(lines))
+    yield cfg, base, "".join(lines)
+    proc.terminate()
+    proc.wait(timeout=20)
+
+
+def truth(cfg):
+    """What the test participant knows: each image's id by its URL, and every right answer."""
+    design = build_design(cfg)
+    rs = ResponseStore(db_path(cfg), design, cfg.seed)
+    by_key = {rs.image_key(t): t for g in range(len(design.groups)) for t in design.trials(g)}
+    rs.close()
+    t = read_dataset(cfg, "test", ["scene_id", "stable"]).to_pylist()
+    right = {r["scene_id"]: ("stand" if r["stable"] else "fall") for r in t}
+    right.update({c: ("stand" if s else "fall") for c, s in design.catch_stable.items()})
+    return design, by_key, right
+
+
+def post(base, path, body, content_type="application/json"):
+    req = urllib.request.Request(base + path, data=json.dumps(body).encode(), method="POST",
+                                 headers={"Content-Type": content_type})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read() or b"{}")
+
+
+def get_status(url):
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read()
+
+
+def test_startup_prints_where_to_go(served):
+    cfg, base, out = served
+    assert "1 groups of 10 images + 4 catch trials" in out
+    assert f"admin:        http://127.0.0.1:{cfg.human.port}/admin?token={ADMIN}" in out
+
+
+def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
+    cfg, base, _ = served
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium); "
+                    "this end-to-end test needs a real browser")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.fail("playwright is missing: pip install -e '.[test]' (never `playwright install`: we use "
+                    f"{CHROMIUM})")
+    design, by_key, right = truth(cfg)
+    seen = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1000, "height": 800})
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(base + "/?workerId=BROWSER1")
+        intro = page.inner_text("#intro")
+        assert "Will it fall?" in intro and "Press F" in intro and "Press J" in intro
+        assert page.input_value("#participant-id") == "BROWSER1"  # taken from the platform's link
+        page.click("#start")
+        for i in range(14):
+            page.wait_for_selector("body[data-ready='1']", timeout=10_000)
+            assert page.inner_text("#progress") == f"Picture {i + 1} of 14"
+            src = page.get_attribute("#stimulus", "src")
+            trial = by_key[src.rsplit("/", 1)[1].removesuffix(".png")]
+            seen.append(trial)
+            a = right[trial]
+            if i % 2:  # both ways of answering: keys and buttons
+                page.keyboard.press("F" if a == "fall" else "J")
+            else:
+                page.click("#btn-fall" if a == "fall" else "#btn-stand")
+        page.wait_for_selector("#done:not([hidden])", timeout=10_000)
+        code = page.inner_text("#completion-code").strip()
+        page.screenshot(path=str(Path(cfg.data_root) / "done.png"))
+        browser.close()
+    assert not errors, errors
+    assert sorted(seen) == sorted(design.trials(0))  # every trial once
+    assert code.startswith("PHYS-") and len(code) == 15
+
+    rs = ResponseStore(db_path(cfg), design, cfg.seed)
+    (row,) = rs.db.execute("SELECT completion_code, exclusion FROM sessions WHERE participant_id='BROWSER1'")
+    assert row == (code, None)
+    rs.close()
+    human_experiment.main(["export", f"data_root={cfg.data_root}", *SMALL])
+    rows = read_responses(responses_path(cfg))
+    assert [r[0] for r in rows] == list(design.scene_ids)
+    for sid, n, k in rows:
+        assert (n, k) == (1, int(right[sid] == "fall")), sid
+    summary = json.loads(summary_path(responses_path(cfg)).read_text())
+    assert summary["n_valid"] >= 1
+
+
+def test_the_server_refuses_what_it_must(served):
+    cfg, base, _ = served
+    design, by_key, right = truth(cfg)
+    s, a = post(base, "/api/start", {"participant_id": "API-1"})
+    s2, b = post(base, "/api/start", {"participant_id": "API-2"})
+    assert s == s2 == 200 and a["n_trials"] == 14 and a["next"] == 0
+    assert post(base, "/api/start", {"participant_id": "API-1"})[0] == 409  # same group twice
+    status, err = post(base, "/api/start", {"participant_id": "bad id; --"})
+    assert status == 400 and "participant id" in err["error"]
+    assert post(base, "/api/answer", {"token": a["token"], "position": 0, "answer": "fall"})[0] == 200
+    assert post(base, "/api/answer", {"token": a["token"], "position": 0, "answer": "stand"})[0] == 409
+    assert post(base, "/api/answer", {"token": "f" * 43, "position": 1, "answer": "fall"})[0] == 403
+    assert post(base, "/api/answer", {"token": a["token"], "position": 1, "answer": "maybe"})[0] == 400
+    assert post(base, "/api/answer", {"token": a["token"], "position": 1, "answer": "fall"},
+                content_type="application/x-www-form-urlencoded")[0] == 400  # no cross-site forms
+    # API-2 answers everything "fall", so fails the stable catch trials: kept, but excluded
+    for pos in range(14):
+        status, r = post(base, "/api/answer", {"token": b["token"], "position": pos, "answer": "fall"})
+        assert status == 200
+    assert r["done"] and r["completion_code"]
+    assert get_status(base + "/img/" + "0" * 24 + ".png")[0] == 404
+    assert get_status(base + "/img/..%2F..%2Fetc%2Fpasswd.png")[0] == 404
+    assert get_status(base + "/static/..%2Fhuman_app.py")[0] == 404
+    assert get_status(base + a["images"][0])[1][:8] == b"\x89PNG\r\n\x1a\n"
+    assert get_status(base + "/admin")[0] == 403
+    assert get_status(base + "/admin?token=wrong")[0] == 403
+    status, page = get_status(base + f"/admin?token={ADMIN}")
+    assert status == 200 and b"Progress" in page
+    status, prog = get_status(base + f"/admin/progress.json?token={ADMIN}")
+    g0 = json.loads(prog)["groups"][0]
+    assert g0["excluded"] >= 1 and g0["in_progress"] >= 1
+    human_experiment.main(["export", f"data_root={cfg.data_root}", *SMALL])
+    summary = json.loads(summary_path(responses_path(cfg)).read_text())
+    reasons = [e["reason"] for e in summary["excluded"]]
+    assert any(r.startswith("catch trials failed: 2 of 4 wrong") for r in reasons)
+    assert any(r.startswith("unfinished: 1 of 14") for r in reasons)
+
