@@ -47,7 +47,9 @@ def _error(status: int, message: str) -> Response:
 def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_token: str) -> Starlette:
     """`images`: trial id -> PNG bytes; `wanted`: valid responses per group."""
     by_key = {store.image_key(t): png for t, png in images.items()}
-    page = (WEB / "index.html").read_bytes()
+    # The one value the page states before a session exists (a remainder group may be smaller).
+    n_trials = max(len(store.design.trials(g)) for g in range(len(store.design.groups)))
+    page = (WEB / "index.html").read_text().replace("{{N_TRIALS}}", str(n_trials)).encode()
     static = {name: (WEB / name).read_bytes() for name in STATIC_TYPES}
 
     def index(request: Request):

@@ -125,7 +125,8 @@ def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(base + "/?workerId=BROWSER1")
         intro = page.inner_text("#intro")
-        assert "Will it fall?" in intro and "Press F" in intro and "Press J" in intro
+        assert "Will it fall?" in intro and "You will see 14 pictures" in intro
+        assert "Press F" in intro and "Press J" in intro
         assert page.input_value("#participant-id") == "BROWSER1"  # taken from the platform's link
         page.click("#start")
         for i in range(14):
