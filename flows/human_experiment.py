@@ -18,7 +18,8 @@ import secrets
 import sys
 
 from conf.cli import parse_cli
-from tasks.human_design import build_design, db_path, load_images, responses_path
+from tasks.human_design import build_design, db_path, load_images
+from tasks.responses import responses_path
 from tasks.stimuli import ensure_datasets
 
 COMMANDS = ("serve", "export")

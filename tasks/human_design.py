@@ -53,10 +53,6 @@ def db_path(cfg: Config) -> Path:
     return Path(cfg.human.db) if cfg.human.db else human_dir(cfg) / "responses.sqlite"
 
 
-def responses_path(cfg: Config) -> Path:
-    return Path(cfg.human.responses) if cfg.human.responses else human_dir(cfg) / "human_responses.csv"
-
-
 def _check(cfg: Config) -> None:
     h = cfg.human
     if not h.datasets:

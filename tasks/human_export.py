@@ -17,8 +17,7 @@ from tasks import store
 from tasks.human_design import Design
 from tasks.human_protocol import count_responses, exclusion_reason
 from tasks.human_store import ResponseStore
-
-HEADER = ("scene_id", "n_responses", "n_fall")
+from tasks.responses import HEADER
 
 
 def summary_path(responses: Path) -> Path:
@@ -56,17 +55,3 @@ def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted:
     return summary
 
 
-def read_responses(path: Path) -> list[tuple[str, int, int]]:
-    """The human-response file as (scene_id, n_responses, n_fall) rows, checked."""
-    with open(path, newline="") as f:
-        r = csv.reader(f)
-        header = tuple(next(r, ()))
-        if header != HEADER:
-            raise ValueError(f"{path}: header must be {','.join(HEADER)}, got {','.join(header)}")
-        rows = []
-        for i, (sid, n, k) in enumerate(r, start=2):
-            n, k = int(n), int(k)
-            if not 0 <= k <= n:
-                raise ValueError(f"{path} line {i}: need 0 <= n_fall <= n_responses, got {n}, {k}")
-            rows.append((sid, n, k))
-    return rows

@@ -14,8 +14,10 @@ from pathlib import Path
 import pytest
 
 from conf import config_from_argv
-from tasks.human_design import build_design, db_path, responses_path
-from tasks.human_export import read_responses, summary_path
+from tasks.human_design import build_design, db_path
+from tasks.responses import responses_path
+from tasks.human_export import summary_path
+from tasks.responses import read_responses
 from tasks.human_store import ResponseStore
 from tasks.stimuli import ensure_datasets, read_dataset
 

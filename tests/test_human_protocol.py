@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from tasks.human_design import Design
-from tasks.human_export import export_responses, read_responses, summary_path
+from tasks.human_export import export_responses, summary_path
+from tasks.responses import read_responses
 from tasks.human_protocol import (DuplicateError, ProtocolError, SessionError, catch_plan, catch_tower,
                                   count_responses, exclusion_reason, is_clear_catch, make_groups, pick_group,
                                   trial_order, validate_answer, validate_participant_id, validate_position,

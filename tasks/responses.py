@@ -1,0 +1,54 @@
+"""The human-response file: written by `flows/human_experiment.py export`, read by the analyses.
+
+Format (docs/human_data.md): CSV with the header `scene_id,n_responses,n_fall`, one row per scene:
+how many valid participants judged the scene, and how many of them said it will fall. A scene
+listed twice, a count that is not a whole number, or n_fall outside 0..n_responses is an error.
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from conf import Config
+
+HEADER = ("scene_id", "n_responses", "n_fall")
+
+
+def responses_path(cfg: Config) -> Path:
+    return Path(cfg.human.responses) if cfg.human.responses else Path(cfg.data_root) / "human" / "human_responses.csv"
+
+
+def read_responses(path: Path) -> list[tuple[str, int, int]]:
+    """The file as (scene_id, n_responses, n_fall) rows, checked."""
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = tuple(next(reader, ()))
+        if header != HEADER:
+            raise ValueError(f"{path}: header must be {','.join(HEADER)}, got {','.join(header)}")
+        rows, seen = [], set()
+        for line, row in enumerate(reader, start=2):
+            if len(row) != 3:
+                raise ValueError(f"{path} line {line}: expected 3 fields ({','.join(HEADER)}), got {len(row)}")
+            sid, n, k = row
+            try:
+                n, k = int(n), int(k)
+            except ValueError:
+                raise ValueError(f"{path} line {line}: n_responses and n_fall must be whole numbers") from None
+            if not 0 <= k <= n:
+                raise ValueError(f"{path} line {line}: need 0 <= n_fall <= n_responses, got {n}, {k}")
+            if sid in seen:
+                raise ValueError(f"{path} line {line}: scene {sid!r} appears twice")
+            seen.add(sid)
+            rows.append((sid, n, k))
+    return rows
+
+
+def human_fall_proportions(cfg: Config) -> tuple[dict[str, float] | None, Path]:
+    """scene_id -> fraction of valid responses judging 'fall' (scenes nobody judged left out), or None
+    when no human-response file exists: then no human figure is shown at all."""
+    path = responses_path(cfg)
+    if not path.exists():
+        if cfg.human.responses:
+            raise FileNotFoundError(f"human.responses: {path} does not exist")
+        return None, path
+    return {sid: k / n for sid, n, k in read_responses(path) if n}, path

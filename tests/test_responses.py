@@ -1,0 +1,36 @@
+import pytest
+
+from conf import config_from_argv
+from tasks.responses import human_fall_proportions, read_responses
+
+
+def write(tmp_path, text):
+    p = tmp_path / "h.csv"
+    p.write_text(text)
+    return p
+
+
+def test_reads_counts_and_proportions(tmp_path):
+    p = write(tmp_path, "scene_id,n_responses,n_fall\ntest-000000,4,1\ntest-000001,0,0\n")
+    assert read_responses(p) == [("test-000000", 4, 1), ("test-000001", 0, 0)]
+    cfg = config_from_argv([f"data_root={tmp_path}", f"human.responses={p}"])
+    props, path = human_fall_proportions(cfg)
+    assert props == {"test-000000": 0.25} and path == p  # unjudged scenes carry no proportion
+
+
+@pytest.mark.parametrize("text, words", [
+    ("id,n,k\n", "header must be scene_id,n_responses,n_fall"),
+    ("scene_id,n_responses,n_fall\na,3,4\n", "line 2: need 0 <= n_fall <= n_responses"),
+    ("scene_id,n_responses,n_fall\na,3,x\n", "line 2: n_responses and n_fall must be whole numbers"),
+    ("scene_id,n_responses,n_fall\na,3,1\na,2,1\n", "line 3: scene 'a' appears twice"),
+    ("scene_id,n_responses,n_fall\na,3\n", "line 2: expected 3 fields"),
+])
+def test_bad_files_get_a_clear_error(tmp_path, text, words):
+    with pytest.raises(ValueError, match=words):
+        read_responses(write(tmp_path, text))
+
+
+def test_no_file_means_no_human_data_unless_one_was_named(tmp_path):
+    assert human_fall_proportions(config_from_argv([f"data_root={tmp_path}"]))[0] is None
+    with pytest.raises(FileNotFoundError, match="human.responses"):
+        human_fall_proportions(config_from_argv([f"data_root={tmp_path}", f"human.responses={tmp_path}/no.csv"]))
