@@ -95,6 +95,35 @@ class SilhouetteRenderer:
         c0 = np.clip(c_lo, 0, W - S)
         r0 = np.clip(r_lo, 0, W - S)
         self.extent = (int(r0[ex].min()), int(r0[ex].max()) + S, int(c0[ex].min()), int(c0[ex].max()) + S)
+        # all levels at once: windows of one image may overlap, so hits are set, never or-ed in place
+        L = int(n_blocks.max())
+        ar = np.arange(S)
+        vi = np.arange(V)[None, :, None, None]
+        rows = r0[:, :, :L, None] + ar  # (B, V, L, S)
+        cols = c0[:, :, :L, None] + ar
+        rd, cd = self.row_dirs[vi, rows], self.col_dirs[vi, cols]  # (B, V, L, S, 3)
+        h = self.size / 2
+        corner = (bx[:, :L] - h, by[:, :L] - h, np.broadcast_to(np.arange(L) * self.size, (B, L)))
+        t_in = t_out = None
+        for k in range(3):  # slab test, one axis at a time (small last axes are slow in numpy)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv = 1.0 / (rd[..., :, None, k] + cd[..., None, :, k])  # (B, V, L, S, S)
+            rel = (corner[k][:, None, :] - self.eyes[None, :, k, None])[..., None, None]
+            # a ray parallel to a slab gets -inf..inf inside it and an empty range outside
+            t1, t2 = rel * inv, (rel + self.size) * inv
+            lo_k, hi_k = np.minimum(t1, t2), np.maximum(t1, t2)
+            t_in = lo_k if t_in is None else np.maximum(t_in, lo_k)
+            t_out = hi_k if t_out is None else np.minimum(t_out, hi_k)
+        hit = (t_out >= t_in) & (t_out > 0) & ex[:, :, :L, None, None]
+        img = (np.arange(B)[:, None] * V + np.arange(V)[None, :]) * (W * W)  # (B, V) flat image starts
+        idx = img[:, :, None, None, None] + rows[..., :, None] * W + cols[..., None, :]
+        out.reshape(-1)[idx[hit]] = True
+        return out
+        # one window size for the whole batch: the largest box, so no block is ever cut
+        S = int(min(W, max(1, (c_hi - c_lo)[ex].max() + 1, (r_hi - r_lo)[ex].max() + 1)))
+        c0 = np.clip(c_lo, 0, W - S)
+        r0 = np.clip(r_lo, 0, W - S)
+        self.extent = (int(r0[ex].min()), int(r0[ex].max()) + S, int(c0[ex].min()), int(c0[ex].max()) + S)
         ar = np.arange(S)
         vi = np.arange(V)[None, :, None]
         img = (np.arange(B)[:, None] * V + np.arange(V)[None, :]) * (W * W)  # (B, V) flat image starts

@@ -1,0 +1,181 @@
+"""The IPE's Bayesian vision on Ray: chains of a chunk of scenes run together, posterior to Parquet.
+
+The vision runs once per scene and every (sigma, phi) cell of the physics sweep reuses it:
+`run_vision` writes (or finds) data_root/vision/<dataset>/<digest>/{samples,scenes}.parquet, and
+`physics_scenes` turns the samples into the sweep's input (20 candidate towers per scene).
+
+samples.parquet: scene_id, sample_index, n_blocks, block_x, block_y, log_likelihood (kept samples,
+after burn-in, thinned). scenes.parquet: one row per scene: status ("ok" or "error"), error (the
+message, naming the scene and the bad field), the MAP tower, posterior n, and per move type the
+number of proposals and the acceptance rate. A scene with a bad input (missing view, corrupt PNG,
+wrong size) gets its error row; the other scenes of its chunk still run.
+Chain c of scene s draws from rng_for(seed, "ipe_vision", scene_id), whatever its chunk.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import ray
+
+from conf import Config, ConfigError
+from ipe.camera import fixed_views
+from ipe.mh import MOVES
+from ipe.render import decode_png
+from ipe.seeding import rng_for
+from ipe.vision import ObservationError, VisionParams, infer_towers, observation_from_rgb
+from tasks import store
+from tasks.runtime import init_ray
+
+SEED_TAG = "ipe_vision"
+VIEW_COLUMNS = ("view0_png", "view1_png", "view2_png")  # the stimulus contract (tasks/stimuli.py)
+SAMPLES_SCHEMA = pa.schema([
+    ("scene_id", pa.string()), ("sample_index", pa.int32()), ("n_blocks", pa.int32()),
+    ("block_x", pa.list_(pa.float64())), ("block_y", pa.list_(pa.float64())), ("log_likelihood", pa.float64()),
+])
+SCENES_SCHEMA = pa.schema(
+    [("scene_id", pa.string()), ("status", pa.string()), ("error", pa.string()), ("n_samples", pa.int32()),
+     ("posterior_n_blocks", pa.int32()), ("map_n_blocks", pa.int32()), ("map_block_x", pa.list_(pa.float64())),
+     ("map_block_y", pa.list_(pa.float64())), ("map_log_posterior", pa.float64())]
+    + [(f"proposed_{m}", pa.int64()) for m in MOVES] + [(f"accept_{m}", pa.float64()) for m in MOVES])
+
+
+def vision_params(cfg: Config) -> VisionParams:
+    v = cfg.vision
+    return VisionParams(steps=v.steps, burn_in=v.burn_in, thin=v.thin, resolution=v.resolution,
+                        blur_sigma=v.blur_sigma, pixel_sd=v.pixel_sd, prior_sd=v.prior_sd,
+                        min_blocks=v.min_blocks, max_blocks=v.max_blocks, anneal_steps=v.anneal_steps,
+                        view_size=cfg.render.view_size, pool=_pool(cfg))
+
+
+def _pool(cfg: Config) -> int:
+    size, res = cfg.render.view_size, cfg.vision.resolution
+    if size % res:
+        raise ConfigError(f"vision.resolution ({res}) must divide render.view_size ({size}): the views are "
+                          "averaged over whole pixel blocks")
+    return size // res
+
+
+def vision_cameras(cfg: Config):
+    """The same three fixed views the stimulus pipeline renders (its camera distribution's mean)."""
+    from tasks.stimuli import camera_distribution
+    return fixed_views(cfg.render.view_step_deg, camera_distribution(cfg))
+
+
+def _observation(scene: dict, params: VisionParams) -> np.ndarray:
+    sid = scene.get("scene_id", "?")
+    views = []
+    for col in VIEW_COLUMNS:
+        data = scene.get(col)
+        if data is None:
+            raise ObservationError(f"scene {sid}: {col} is missing")
+        try:
+            views.append(decode_png(data))
+        except Exception as e:  # PIL raises several types for a bad file
+            raise ObservationError(f"scene {sid}: {col} is not a readable PNG ({type(e).__name__}: {e})") from None
+    try:
+        return observation_from_rgb(views, params.resolution, names=VIEW_COLUMNS, expected_size=params.view_size)
+    except ObservationError as e:
+        raise ObservationError(f"scene {sid}: {e}") from None
+
+
+def infer_chunk(scenes: list[dict], params: VisionParams, cams, seed: int, block_size: float = 1.0):
+    """Plain function (in-process or in a Ray task): (samples, scenes) tables for a chunk of scenes,
+    each a dict with scene_id and the three view PNGs. Bad scenes get error rows, never an exception."""
+    good, obs, errors = [], [], {}
+    for scene in scenes:
+        sid = str(scene.get("scene_id"))
+        try:
+            obs.append(_observation(scene, params))
+            good.append(sid)
+        except ObservationError as e:
+            errors[sid] = str(e)
+    samples = {name: [] for name in SAMPLES_SCHEMA.names}
+    rows = {name: [] for name in SCENES_SCHEMA.names}
+    result = None
+    if good:
+        rngs = [rng_for(seed, SEED_TAG, sid) for sid in good]
+        result = infer_towers(np.stack(obs), cams, params, rngs, block_size=block_size)
+        rates = result.acceptance_rates()
+    index = {sid: c for c, sid in enumerate(good)}
+    for scene in scenes:
+        sid = str(scene.get("scene_id"))
+        row = dict.fromkeys(SCENES_SCHEMA.names)
+        row["scene_id"] = sid
+        if sid in errors:
+            row.update(status="error", error=errors[sid], n_samples=0)
+        else:
+            c = index[sid]
+            ns = result.n[c]
+            for j, k in enumerate(ns):
+                samples["scene_id"].append(sid)
+                samples["sample_index"].append(j)
+                samples["n_blocks"].append(int(k))
+                samples["block_x"].append(result.X[c, j, :k, 0].tolist())
+                samples["block_y"].append(result.X[c, j, :k, 1].tolist())
+                samples["log_likelihood"].append(float(result.log_likelihood[c, j]))
+            mn = int(result.map_n[c])
+            row.update(status="ok", error="", n_samples=len(ns), posterior_n_blocks=int(np.bincount(ns).argmax()),
+                       map_n_blocks=mn, map_block_x=result.map_X[c, :mn, 0].tolist(),
+                       map_block_y=result.map_X[c, :mn, 1].tolist(),
+                       map_log_posterior=float(result.map_log_posterior[c]))
+            for m, name in enumerate(MOVES):
+                row[f"proposed_{name}"] = int(result.proposed[c, m])
+                row[f"accept_{name}"] = None if np.isnan(rates[c, m]) else float(rates[c, m])
+        for name in SCENES_SCHEMA.names:
+            rows[name].append(row[name])
+    return pa.table(samples, schema=SAMPLES_SCHEMA), pa.table(rows, schema=SCENES_SCHEMA)
+
+
+# deterministic per scene, so a retry after a dead worker returns the same rows
+_infer_chunk_task = ray.remote(max_retries=3, num_returns=2)(infer_chunk)
+
+
+def infer_scenes(cfg: Config, scenes: list[dict]) -> tuple[pa.Table, pa.Table]:
+    """Fan the scenes out over Ray tasks of cfg.vision.scenes_per_task scenes; (samples, scenes)."""
+    params, cams = vision_params(cfg), vision_cameras(cfg)
+    per_task = cfg.vision.scenes_per_task
+    init_ray(cfg.ray)
+    refs = [_infer_chunk_task.remote(scenes[a:a + per_task], params, cams, cfg.seed, cfg.world.block_size)
+            for a in range(0, len(scenes), per_task)]
+    samples, rows = zip(*[(ray.get(s), ray.get(r)) for s, r in refs])
+    return pa.concat_tables(samples), pa.concat_tables(rows)
+
+
+def vision_dir(cfg: Config, name: str) -> Path:
+    from tasks.stimuli import dataset_fingerprint
+    digest = cfg.digest("vision", "render", "world")
+    return Path(cfg.data_root) / "vision" / name / f"{dataset_fingerprint(cfg, name)}-{digest}-s{cfg.seed}"
+
+
+def run_vision(cfg: Config, name: str = "test") -> tuple[pa.Table, pa.Table]:
+    """The posterior of every scene of a stimulus dataset, computed once and then read back."""
+    from tasks import stimuli
+    folder = vision_dir(cfg, name)
+    paths = folder / "samples.parquet", folder / "scenes.parquet"
+    if all(p.exists() for p in paths):  # atomic writes: an existing file is complete
+        return pq.read_table(paths[0]), pq.read_table(paths[1])
+    stimuli.ensure_dataset(cfg, name, progress=False)
+    scenes = stimuli.read_dataset(cfg, name, columns=["scene_id", *VIEW_COLUMNS]).to_pylist()
+    samples, rows = infer_scenes(cfg, scenes)
+    store.write_parquet(samples, paths[0])
+    store.write_parquet(rows, paths[1])  # written last: its presence marks the pair complete
+    return samples, rows
+
+
+def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, list]]:
+    """The physics sweep's input: per scene, n_per_scene posterior samples, evenly spaced through the
+    chain (deterministic; samples are reused in order when a scene has fewer)."""
+    d = samples.sort_by([("scene_id", "ascending"), ("sample_index", "ascending")]).to_pydict()
+    by_scene: dict[str, list] = {}
+    for sid, bx, by in zip(d["scene_id"], d["block_x"], d["block_y"]):
+        by_scene.setdefault(sid, []).append((np.asarray(bx), np.asarray(by)))
+    out = []
+    for sid, towers in by_scene.items():
+        S = len(towers)
+        pick = [int((j + 0.5) * S / n_per_scene) for j in range(n_per_scene)] if S >= n_per_scene else \
+            [j % S for j in range(n_per_scene)]
+        out.append((sid, [towers[i] for i in pick]))
+    return out
