@@ -102,6 +102,8 @@ class GridConf:
                     min=0.0)
     chosen_sigma: float = _f(0.1, "the paper's chosen sigma for Experiments 2-4", min=0.0)
     chosen_phi: float = _f(40.0, "the paper's chosen phi for Experiments 2-4", min=0.0)
+    models: tuple = _f(("ipe", "ipe_perfect"), "IPE variants swept: ipe = Bayesian vision, ipe_perfect = true geometry",
+                       choices=("ipe", "ipe_perfect"))
 
 
 @dataclass(frozen=True)
@@ -120,6 +122,41 @@ class VisionConf:
     anneal_steps: int = _f(500, "burn-in steps over which the likelihood is tempered from 0.05 to 1 "
                            "(helps the chain find the mode; samples are kept only after burn_in)", min=0)
     scenes_per_task: int = _f(64, "scenes per Ray task; their chains run together in one batch", min=1)
+
+
+@dataclass(frozen=True)
+class CnnConf:
+    networks: tuple = _f(("lenet", "alexnet", "alexnet_pretrained"), "networks the data sweep trains",
+                         choices=("lenet", "alexnet", "alexnet_pretrained"))
+    sizes: tuple = _f((100, 200, 500, 1000, 2000, 5000, 10000, 20000, 200000),
+                      "training-set sizes (Experiment 2); each <= stimuli.n_train", min=1)
+    subsets: int = _f(5, "independently sampled training sets per size (one when the size is the whole pool)",
+                      min=1)
+    lenet_size: int = _f(64, "LeNet input side, pixels (stimuli are resized)", min=16, max=1024)
+    alexnet_size: int = _f(224, "AlexNet input side, pixels", min=63, max=1024)
+    batch_size: int = _f(64, "SGD minibatch size", min=1)
+    epochs: int = _f(10, "passes over the training set (small sets get more, see min_steps)", min=1)
+    min_steps: int = _f(2000, "fewest SGD steps any model gets: small sets take more epochs", min=0)
+    lr_lenet: float = _f(0.01, "SGD learning rate, LeNet (the paper's)", min=0.0, min_exclusive=True)
+    lr_alexnet: float = _f(0.2, "SGD learning rate, AlexNet from scratch (the paper's)", min=0.0,
+                           min_exclusive=True)
+    lr_finetune: float = _f(0.01, "SGD learning rate, fine-tuning pretrained AlexNet (the paper's)", min=0.0,
+                            min_exclusive=True)
+    momentum: float = _f(0.9, "SGD momentum", min=0.0, max=1.0)
+    weight_decay: float = _f(5e-4, "SGD weight decay (L2)", min=0.0)
+    warmup_steps: int = _f(500, "linear learning-rate warmup, steps (keeps AlexNet's lr 0.2 from diverging)",
+                           min=0)
+    clip_norm: float = _f(5.0, "clip the gradient norm to this (0 = off)", min=0.0)
+    augment: bool = _f(True, "random left-right mirroring of training images (stability is mirror-invariant)")
+    pretrained_weights: str = _f("", "torchvision-format ImageNet AlexNet state dict (.pth); '' = pretrained "
+                                 "rows not run")
+    cache_mb: float = _f(1024.0, "a training set whose decoded pixels fit this keeps them between epochs; "
+                         "larger ones are streamed from the shards", min=0.0)
+    num_workers: int = _f(1, "Ray Train workers per training (data parallel)", min=1)
+    cpus_per_worker: int = _f(1, "CPUs per Ray Train worker (its torch threads)", min=1)
+    device: str = _f("auto", "auto = a GPU per worker when the Ray cluster has GPUs, else CPU",
+                     choices=("auto", "cpu", "gpu"))
+    keep_checkpoints: bool = _f(False, "keep each training's Ray Train checkpoints after it is recorded")
 
 
 @dataclass(frozen=True)
@@ -160,6 +197,7 @@ class Config:
     grid: GridConf = field(default_factory=GridConf, metadata={"help": "sigma x phi grid"})
     vision: VisionConf = field(default_factory=VisionConf, metadata={"help": "IPE Bayesian vision"})
     tracking: TrackingConf = field(default_factory=TrackingConf, metadata={"help": "MLflow tracking"})
+    cnn: CnnConf = field(default_factory=CnnConf, metadata={"help": "CNNs"})
     human: HumanConf = field(default_factory=HumanConf, metadata={"help": "behavioural experiment"})
 
     def to_dict(self) -> dict:

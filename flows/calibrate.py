@@ -22,7 +22,6 @@ Writes DATA_ROOT/calibration/force_scale.json and .md (atomically) and logs an M
 from __future__ import annotations
 
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -34,32 +33,29 @@ sys.path.insert(0, str(ROOT))
 from conf import ConfigError, config_from_argv, help_text  # noqa: E402
 from tasks import store  # noqa: E402
 from tasks.physics import perfect_scenes, sweep, test_geometry  # noqa: E402
+from tasks.tables import published_results  # noqa: E402
+from tasks.tracking import flow_run  # noqa: E402
 
-REFERENCE = Path("/work/shared/reference/zhang2016_results.json")
 GOLDEN = (math.sqrt(5) - 1) / 2
 
 
 def log_to_mlflow(cfg, result: dict, artifacts: list[Path]) -> str:
-    """Driver-only MLflow logging (to be swapped for tasks/tracking.py): params, metrics, artifacts."""
-    import mlflow
-    mlflow.set_tracking_uri(os.environ.get("MLFLOW_TRACKING_URI")
-                            or f"sqlite:///{(Path(cfg.data_root) / 'mlflow.db').resolve()}")
-    mlflow.set_experiment("calibrate")
-    with mlflow.start_run(run_name=f"force_scale-{cfg.profile}") as run:
-        mlflow.log_params({"force_scale": result["force_scale"], "grid_sigma": list(cfg.grid.sigma),
-                           "grid_phi": list(cfg.grid.phi), "n_runs": cfg.physics.n_runs,
-                           "n_scenes": result["n_scenes"], "profile": cfg.profile, "seed": cfg.seed})
-        metrics = {"loss": result["loss"], "rmse": result["rmse"], "loss_literal": result["loss_literal"]}
+    """One MLflow run (experiment 'calibrate', from this driver only): the fit, per-cell residuals, files."""
+    with flow_run(cfg, "calibrate") as run:
+        metrics = {"force_scale": result["force_scale"], "loss": result["loss"], "rmse": result["rmse"],
+                   "loss_literal": result["loss_literal"]}
         for cell in result["cells"]:
             metrics[f"residual_s{cell['sigma']:g}_p{cell['phi']:g}"] = cell["residual"]
-        mlflow.log_metrics(metrics)
+        run.log_metrics(metrics)
+        for e in result["evaluations"]:
+            run.child(f"force_scale={e['force_scale']:.2f}", {"force_scale": e["force_scale"]}, {"loss": e["loss"]})
         for path in artifacts:
-            mlflow.log_artifact(str(path))
-        return run.info.run_id
+            run.log_artifact(path)
+        return run.run_id
 
 
 def table1(cfg) -> np.ndarray:
-    ref = store.read_json(REFERENCE)["table1_ipe_grid"]
+    ref = published_results()["table1_ipe_grid"]
     if list(map(float, ref["sigma"])) != list(cfg.grid.sigma) or list(map(float, ref["phi"])) != list(cfg.grid.phi):
         raise ConfigError(f"grid.sigma / grid.phi must be Table 1's {ref['sigma']} x {ref['phi']} to calibrate, "
                           f"got {list(cfg.grid.sigma)} x {list(cfg.grid.phi)}")
@@ -189,6 +185,7 @@ def main(argv: list[str]) -> int:
     run_id = log_to_mlflow(cfg, result, [js, md])
     print(markdown(cfg, result))
     print(f"wrote {js} and {md}; MLflow run {run_id} (experiment 'calibrate')")
+    print(f"to use it: physics.force_scale={scale:.1f} on the command line, or in conf/<profile>.yaml")
     return 0
 
 

@@ -1,0 +1,46 @@
+"""Experiment 1 end to end: the IPE's sigma x phi grid, from stimuli to Table 1, tracked in MLflow.
+
+Usage:
+    python flows/grid_sweep.py                                   # laptop profile, ./data
+    python flows/grid_sweep.py profile=paper ray.address=auto data_root=/shared/physcene
+    python flows/grid_sweep.py grid.sigma=[0,0.1] grid.phi=[0,40] # a smaller grid
+    python flows/grid_sweep.py tracking.uri=http://mlflow:5000 tracking.scheduled=true
+    python flows/grid_sweep.py --help                            # every key, default and meaning
+
+Makes or reuses the test stimuli, runs the vision once per scene, simulates every cell for the full
+IPE and the perfect-perception IPE with the literal and the calibrated force, and writes
+DATA_ROOT/reports/grid_sweep/<config digest>/ (table1.md, table1.csv, table1_heatmap.png,
+predictions.parquet). Finished stages are reused: a rerun of the same config takes seconds, an
+added sigma computes only its cells, and a killed run picks up where it stopped.
+"""
+import sys
+import time
+
+from conf.cli import parse_cli
+from tasks.experiment1 import run_experiment1
+from tasks.runtime import init_ray
+from tasks.tracking import flow_run, ui_command
+
+
+def main(argv=None):
+    cfg = parse_cli(argv, __doc__)
+    init_ray(cfg.ray)
+    t0 = time.perf_counter()
+    with flow_run(cfg, "grid_sweep") as run:
+        out = run_experiment1(cfg, run)
+        previous = run.previous_run()
+        changed = previous is not None and previous.data.tags.get("results_digest") != out["results_digest"]
+        run.set_tags({"results_digest": out["results_digest"], "results_changed": str(changed).lower()})
+        run.log_metrics({k: v for k, v in out["timings"].items()} | {"wall_s": time.perf_counter() - t0})
+    print(out["files"]["table1_md"].read_text())
+    if changed:
+        print(f"NOTE: results differ from the previous run of this config ({previous.info.run_id}): "
+              f"tagged results_changed=true")
+    print(f"artifacts: {out['folder']}")
+    print(f"MLflow run {run.run_id}; open the UI with:\n  {ui_command(cfg)}")
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

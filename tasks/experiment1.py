@@ -1,0 +1,121 @@
+"""Experiment 1 from stimuli to tables: the stages behind flows/grid_sweep.py.
+
+Stages, each reused when its output for the same inputs exists: stimuli (the test set), vision (one
+posterior per scene, shared by every cell), physics (one file per model, force scale and cell), and
+the report (Table 1 beside the paper, stable/unstable accuracy, a heat-map, human correlations when
+a human-response file exists). Only this driver logs to MLflow.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import pyarrow as pa
+
+from conf import Config
+from tasks import store
+from tasks.grid import cell_accuracy, human_correlation, run_grid
+from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
+from tasks.responses import human_fall_proportions
+from tasks.stimuli import dataset_fingerprint, ensure_datasets, read_dataset
+from tasks.tables import grid_markdown, heatmap_png, published_table1, rows_csv
+from tasks.tracking import FlowRun
+
+DATASET = "test"
+
+
+def force_scales(cfg: Config) -> dict[str, float]:
+    """The literal reading (1 N per unit phi) and the calibrated scale (physics.force_scale)."""
+    return {"literal": 1.0, "calibrated": cfg.physics.force_scale}
+
+
+def perceptions(cfg: Config, geometry: pa.Table, progress: bool) -> dict[str, tuple[list, str]]:
+    """model -> (scenes [(scene_id, towers)], digest of what the towers came from)."""
+    data = dataset_fingerprint(cfg, DATASET)
+    out = {"ipe_perfect": (perfect_scenes(geometry), data)}
+    if cfg.grid.models and "ipe" in cfg.grid.models:
+        from tasks.vision import ensure_posterior, posterior_scenes  # the vision stage, once per scene
+        posterior, digest = ensure_posterior(cfg, DATASET, progress=progress)
+        out["ipe"] = (posterior_scenes(posterior, cfg.physics.n_runs), digest)
+    return {m: out[m] for m in cfg.grid.models}
+
+
+def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
+    timings = {}
+    t = time.perf_counter()
+    ensure_datasets(cfg, [DATASET], progress=progress)
+    geometry = read_dataset(cfg, DATASET, GEOMETRY_COLUMNS)
+    stable = dict(zip(geometry.column("scene_id").to_pylist(), geometry.column("stable").to_pylist()))
+    run.set_tags({f"input.{DATASET}": dataset_fingerprint(cfg, DATASET), "n_scenes": len(stable)})
+    timings["stimuli_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    models = perceptions(cfg, geometry, progress)
+    timings["vision_s"] = time.perf_counter() - t
+    human, human_path = human_fall_proportions(cfg)
+    published = published_table1()
+
+    grids, preds = {}, []
+    t = time.perf_counter()
+    for model, (scenes, digest) in models.items():
+        for label, scale in force_scales(cfg).items():
+            pred = run_grid(cfg, scenes, model=model, force_scale=scale, inputs_digest=digest, progress=progress)
+            rows = cell_accuracy(pred, stable)
+            if human is not None:
+                r_fall = human_correlation(pred, human, "p_fall")
+                r_moved = human_correlation(pred, human, "moved_fraction")
+                for r in rows:
+                    r["human_r_p_fall"] = r_fall.get((r["sigma"], r["phi"]))
+                    r["human_r_moved"] = r_moved.get((r["sigma"], r["phi"]))
+            for r in rows:
+                r["paper_acc_all"] = published.get((r["sigma"], r["phi"]))
+            grids[(model, label)] = rows
+            preds.append(pred)
+    timings["physics_s"] = time.perf_counter() - t
+
+    predictions = pa.concat_tables(preds)
+    results_digest = hashlib.sha256(json.dumps(
+        {f"{m}/{l}": rows for (m, l), rows in grids.items()}, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    folder = Path(cfg.data_root) / "reports" / "grid_sweep" / cfg.digest()
+    files = write_report(cfg, folder, grids, predictions, human_path if human is not None else None)
+    for (model, label), rows in grids.items():
+        for r in rows:
+            params = {"model": model, "force": label, "force_scale": force_scales(cfg)[label],
+                      "sigma": r["sigma"], "phi": r["phi"], "n_runs": cfg.physics.n_runs, "n_scenes": r["n"]}
+            metrics = {k: r[k] for k in ("acc_all", "acc_stable", "acc_unstable", "human_r_p_fall", "human_r_moved")
+                       if r.get(k) is not None}
+            run.child(f"{model}-{label}-s{r['sigma']:g}-p{r['phi']:g}", params, metrics)
+    for f in files.values():
+        run.log_artifact(f, "report")
+    return {"grids": grids, "files": files, "results_digest": results_digest, "timings": timings,
+            "human": str(human_path) if human is not None else None, "folder": folder}
+
+
+def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, human_path) -> dict[str, Path]:
+    published = published_table1()
+    calibrated = cfg.physics.force_scale
+    all_rows = [{"model": m, "force": l, **r} for (m, l), rows in grids.items() for r in rows]
+    md = [f"# Experiment 1: the IPE's sigma x phi grid ({cfg.profile} profile)", "",
+          f"{all_rows[0]['n']} test scenes, {cfg.physics.n_runs} noisy simulations per scene and cell. "
+          f"Accuracy in %; each cell reads `ours (paper, ours - paper)`. Force: literal = phi in Newtons; "
+          f"calibrated = phi x {calibrated:g} N (physics.force_scale, fitted to Table 1 only by flows/calibrate.py).",
+          ""]
+    for (model, label), rows in grids.items():
+        name = {"ipe": "full IPE (Bayesian vision)", "ipe_perfect": "perfect-perception IPE (true geometry)"}[model]
+        md.append(grid_markdown(rows, "acc_all", f"{name}, {label} force: accuracy, all towers", published))
+        md.append(grid_markdown(rows, "acc_stable", f"{name}, {label} force: accuracy on stable towers"))
+        md.append(grid_markdown(rows, "acc_unstable", f"{name}, {label} force: accuracy on unstable towers"))
+        if human_path is not None:
+            md.append(grid_markdown(rows, "human_r_p_fall", f"{name}, {label} force: Pearson r with humans"))
+    md.append(f"Human responses: {human_path}" if human_path is not None else
+              "Human responses: none configured (human.responses), so no human figures are shown.")
+    files = {
+        "table1_md": store.write_text("\n".join(md) + "\n", folder / "table1.md"),
+        "table1_csv": store.write_text(rows_csv(all_rows), folder / "table1.csv"),
+        "heatmap_png": store.write_bytes(heatmap_png({f"{m} ({l})": rows for (m, l), rows in grids.items()}),
+                                         folder / "table1_heatmap.png"),
+        "predictions": store.write_parquet(predictions, folder / "predictions.parquet"),
+    }
+    return files

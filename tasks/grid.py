@@ -1,0 +1,96 @@
+"""Experiment 1's sigma x phi grid as resumable stages: one Parquet file per (model, force scale, cell).
+
+A cell's file is written (atomically) once every chunk of scenes in it has come back from Ray, under
+a folder named by the digest of everything its numbers depend on. So a rerun of the same config
+reads every cell from disk, an added sigma computes only its new cells, and a killed run loses at
+most the cells in flight. Ray tasks only simulate and return tables; this driver writes the files.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import ray
+from tqdm import tqdm
+
+from conf import Config
+from tasks import store
+from tasks.physics import SCHEMA, _simulate_chunk_task, physics_params
+
+
+def cell_name(sigma: float, phi: float) -> str:
+    return f"cell-sigma{sigma:g}-phi{phi:g}.parquet"
+
+
+def stage_dir(cfg: Config, model: str, force_scale: float, inputs_digest: str) -> Path:
+    """Where one grid's cells live: named by the model, the force scale and what the rows depend on."""
+    p = physics_params(cfg, force_scale)
+    recipe = {"seed": cfg.seed, "n_runs": cfg.physics.n_runs, "physics": {k: getattr(p, k) for k in p.__dataclass_fields__},
+              "inputs": inputs_digest, "model": model}
+    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return Path(cfg.data_root) / "predictions" / "grid" / f"{model}-fs{force_scale:g}-{digest}"
+
+
+def run_grid(cfg: Config, scenes: list, *, model: str, force_scale: float, inputs_digest: str,
+             cells: list[tuple[float, float]] | None = None, progress: bool = True) -> pa.Table:
+    """Every cell of the grid for `scenes` [(scene_id, towers)], reusing the cells already on disk."""
+    cells = cells or [(float(s), float(p)) for s in cfg.grid.sigma for p in cfg.grid.phi]
+    folder = stage_dir(cfg, model, force_scale, inputs_digest)
+    store.remove_temporaries(folder)
+    missing = [c for c in cells if not (folder / cell_name(*c)).exists()]
+    per_task = cfg.physics.scenes_per_task
+    chunks = [scenes[a:a + per_task] for a in range(0, len(scenes), per_task)]
+    params = ray.put(physics_params(cfg, force_scale)) if missing else None
+    owner, parts = {}, {c: [] for c in missing}
+    for c in missing:
+        for chunk in chunks:
+            ref = _simulate_chunk_task.remote(chunk, [c], cfg.physics.n_runs, cfg.seed, params, model)
+            owner[ref] = c
+    desc = f"{model} fs={force_scale:g}: {len(missing)}/{len(cells)} cells to simulate"
+    with tqdm(total=len(owner), desc=desc, unit="task", disable=not progress) as bar:
+        todo = list(owner)
+        while todo:
+            done, todo = ray.wait(todo, num_returns=1)
+            c = owner[done[0]]
+            parts[c].append(ray.get(done[0]))
+            bar.update(1)
+            if len(parts[c]) == len(chunks):
+                table = pa.concat_tables(parts.pop(c)).sort_by("scene_id")
+                store.write_parquet(table, folder / cell_name(*c))
+    return pa.concat_tables([pq.read_table(folder / cell_name(*c), schema=SCHEMA) for c in cells])
+
+
+def cell_accuracy(pred: pa.Table, stable: dict) -> list[dict]:
+    """Per (sigma, phi): accuracy on all, stable and unstable towers (pred_fall vs ground truth)."""
+    d = pred.select(["scene_id", "sigma", "phi", "pred_fall", "p_fall"]).to_pydict()
+    by_cell: dict = {}
+    for sid, s, p, pf in zip(d["scene_id"], d["sigma"], d["phi"], d["pred_fall"]):
+        by_cell.setdefault((s, p), []).append((pf, not stable[sid]))
+    out = []
+    for (s, p), rows in sorted(by_cell.items()):
+        a = np.array(rows, bool)
+        right = a[:, 0] == a[:, 1]
+        unstable = a[:, 1]
+        out.append({"sigma": s, "phi": p, "n": len(a), "acc_all": 100 * right.mean(),
+                    "acc_stable": 100 * right[~unstable].mean() if (~unstable).any() else float("nan"),
+                    "acc_unstable": 100 * right[unstable].mean() if unstable.any() else float("nan")})
+    return out
+
+
+def human_correlation(pred: pa.Table, human: dict, column: str = "p_fall") -> dict:
+    """Pearson r per cell between a model column and the human fall proportion, over the scenes both have."""
+    d = pred.select(["scene_id", "sigma", "phi", column]).to_pydict()
+    by_cell: dict = {}
+    for sid, s, p, v in zip(d["scene_id"], d["sigma"], d["phi"], d[column]):
+        if sid in human:
+            by_cell.setdefault((s, p), []).append((v, human[sid]))
+    out = {}
+    for cell, rows in by_cell.items():
+        a = np.array(rows, float)
+        ok = len(a) > 2 and a[:, 0].std() > 0 and a[:, 1].std() > 0
+        out[cell] = float(np.corrcoef(a[:, 0], a[:, 1])[0, 1]) if ok else float("nan")
+    return out
