@@ -35,10 +35,14 @@ def perceptions(cfg: Config, geometry: pa.Table, progress: bool) -> dict[str, tu
     """model -> (scenes [(scene_id, towers)], digest of what the towers came from)."""
     data = dataset_fingerprint(cfg, DATASET)
     out = {"ipe_perfect": (perfect_scenes(geometry), data)}
-    if cfg.grid.models and "ipe" in cfg.grid.models:
-        from tasks.vision import ensure_posterior, posterior_scenes  # the vision stage, once per scene
-        posterior, digest = ensure_posterior(cfg, DATASET, progress=progress)
-        out["ipe"] = (posterior_scenes(posterior, cfg.physics.n_runs), digest)
+    if "ipe" in cfg.grid.models:
+        from tasks.vision import physics_scenes, run_vision, vision_dir  # once per scene, shared by all cells
+        samples, per_scene = run_vision(cfg, DATASET)
+        failed = [r for r in per_scene.to_pylist() if r["status"] != "ok"]
+        if failed:
+            print(f"vision: {len(failed)} scene(s) could not be read and are left out of the full IPE: "
+                  + "; ".join(r["error"] for r in failed[:5]))
+        out["ipe"] = (physics_scenes(samples, cfg.physics.n_runs), vision_dir(cfg, DATASET).name)
     return {m: out[m] for m in cfg.grid.models}
 
 

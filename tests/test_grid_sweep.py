@@ -1,0 +1,175 @@
+"""grid_sweep end to end: real Ray, real MLflow on a temporary SQLite store, real Parquet; reruns,
+an added sigma, a killed run that resumes, and a Ray worker killed mid-task."""
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from mlflow.tracking import MlflowClient
+
+from conf import config_from_argv
+from tasks.grid import cell_name, run_grid, stage_dir
+from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
+from tasks.stimuli import dataset_fingerprint, ensure_datasets, read_dataset
+from tasks.tracking import tracking_uri
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "flows"))
+import grid_sweep  # noqa: E402
+
+TINY = ["stimuli.n_test=6", "stimuli.datasets=[test]", "render.image_size=64", "render.view_size=64",
+        "grid.sigma=[0,0.1]", "grid.phi=[0,40]", "physics.n_runs=3", "physics.force_scale=350",
+        "physics.scenes_per_task=2", "vision.steps=300", "vision.burn_in=150", "vision.anneal_steps=100",
+        "vision.thin=10", "vision.scenes_per_task=3"]
+
+
+def cells_of(root, cfg, model, scale):
+    inputs = dataset_fingerprint(cfg, "test")
+    if model == "ipe":
+        from tasks.vision import vision_dir
+        inputs = vision_dir(cfg, "test").name
+    return stage_dir(cfg, model, scale, inputs)
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory, ray_session):
+    root = tmp_path_factory.mktemp("grid")
+    out = grid_sweep.main([f"data_root={root}", *TINY])
+    return root, out
+
+
+def test_artifacts_and_child_runs(first_run):
+    root, out = first_run
+    cfg = config_from_argv([f"data_root={root}", *TINY])
+    for name in ("table1_md", "table1_csv", "heatmap_png", "predictions"):
+        assert out["files"][name].exists()
+    pred = pq.read_table(out["files"]["predictions"])
+    # 2 models x 2 force readings x 4 cells x 6 scenes
+    assert pred.num_rows == 2 * 2 * 4 * 6
+    assert set(pred.column("model").to_pylist()) == {"ipe", "ipe_perfect"}
+    assert set(pred.column("force_scale").to_pylist()) == {1.0, 350.0}
+    p = pred.column("p_fall").to_pylist()
+    assert all(0 <= v <= 1 for v in p)
+    md = out["files"]["table1_md"].read_text()
+    assert "(94.2, " in md and "no human figures" in md  # the paper's cell beside ours; no invented humans
+
+    client = MlflowClient(tracking_uri(cfg))
+    exp = client.get_experiment_by_name("grid_sweep")
+    parent = client.get_run(out_run_id(client, exp))
+    assert parent.data.tags["git_commit"] and parent.data.tags["git_dirty"] in ("true", "false")
+    assert parent.data.tags["input.test"] == dataset_fingerprint(cfg, "test")
+    assert parent.data.params["physics.n_runs"] == "3"
+    children = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'",
+                                  max_results=200)
+    assert len(children) == 16
+    by_name = {c.info.run_name: c for c in children}
+    c = by_name["ipe_perfect-calibrated-s0.1-p40"]
+    assert c.data.params["sigma"] == "0.1" and c.data.params["phi"] == "40.0"
+    assert c.data.params["force_scale"] == "350.0"
+    rows = [r for r in out["grids"][("ipe_perfect", "calibrated")] if r["sigma"] == 0.1 and r["phi"] == 40]
+    assert c.data.metrics["acc_all"] == pytest.approx(rows[0]["acc_all"])
+    arts = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
+    assert {"report/table1.md", "report/table1.csv", "report/table1_heatmap.png", "report/predictions.parquet"} <= arts
+
+
+def out_run_id(client, exp):
+    runs = client.search_runs([exp.experiment_id], "tags.flow = 'grid_sweep'", order_by=["attributes.start_time ASC"])
+    return [r for r in runs if "mlflow.parentRunId" not in r.data.tags][0].info.run_id
+
+
+def test_same_config_again_reuses_every_stage(first_run):
+    root, out = first_run
+    cfg = config_from_argv([f"data_root={root}", *TINY])
+    files = [p for m in ("ipe", "ipe_perfect") for s in (1.0, 350.0) for p in cells_of(root, cfg, m, s).iterdir()]
+    before = {p: p.stat().st_mtime_ns for p in files}
+    again = grid_sweep.main([f"data_root={root}", *TINY])
+    assert {p: p.stat().st_mtime_ns for p in files} == before
+    assert again["results_digest"] == out["results_digest"]
+    assert again["timings"]["physics_s"] < 10  # read from disk, not simulated
+    client = MlflowClient(tracking_uri(cfg))
+    exp = client.get_experiment_by_name("grid_sweep")
+    last = client.search_runs([exp.experiment_id], "tags.flow = 'grid_sweep'", order_by=["attributes.start_time DESC"],
+                              max_results=50)
+    last = [r for r in last if "mlflow.parentRunId" not in r.data.tags][0]
+    assert last.data.tags["results_changed"] == "false"
+
+
+def test_an_added_sigma_computes_only_its_cells(first_run):
+    root, _ = first_run
+    extra = [a if not a.startswith("grid.sigma") else "grid.sigma=[0,0.05,0.1]" for a in TINY]
+    cfg = config_from_argv([f"data_root={root}", *extra, "grid.models=[ipe_perfect]"])
+    folder = cells_of(root, cfg, "ipe_perfect", 350.0)
+    before = {p: p.stat().st_mtime_ns for p in folder.iterdir()}
+    geometry = read_dataset(cfg, "test", GEOMETRY_COLUMNS)
+    run_grid(cfg, perfect_scenes(geometry), model="ipe_perfect", force_scale=350.0,
+             inputs_digest=dataset_fingerprint(cfg, "test"), progress=False)
+    after = {p: p.stat().st_mtime_ns for p in folder.iterdir()}
+    assert {p: after[p] for p in before} == before
+    assert sorted(p.name for p in set(after) - set(before)) == sorted(cell_name(0.05, phi) for phi in (0.0, 40.0))
+
+
+def test_a_killed_run_resumes_with_identical_results(first_run, tmp_path, ray_session):
+    root, out = first_run
+    args = [f"data_root={tmp_path}", *TINY, "grid.models=[ipe_perfect]",
+            f"ray.address={ray_session.get_runtime_context().gcs_address}"]
+    cfg = config_from_argv(args)
+    folder = cells_of(tmp_path, cfg, "ipe_perfect", 1.0)
+    proc = subprocess.Popen([sys.executable, "flows/grid_sweep.py", *args], cwd=ROOT, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (folder.exists() and any(folder.glob("cell-*.parquet"))):
+        assert proc.poll() is None, "the flow ended before it could be killed"
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = {p.name for p in folder.glob("cell-*.parquet")}
+    assert 0 < len(done_before) < 4
+    resumed = grid_sweep.main(args[:-1])
+    ours = pq.read_table(resumed["files"]["predictions"]).to_pylist()
+    theirs = [r for r in pq.read_table(out["files"]["predictions"]).to_pylist() if r["model"] == "ipe_perfect"]
+    key = lambda r: (r["force_scale"], r["sigma"], r["phi"], r["scene_id"])  # noqa: E731
+    assert sorted(ours, key=key) == sorted(theirs, key=key)
+
+
+def _simulate_workers():
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if (d / "cmdline").read_bytes().startswith(b"ray::simulate_chunk"):
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+def test_a_worker_killed_mid_task_is_retried_without_changing_results(first_run, tmp_path):
+    root, out = first_run
+    args = [f"data_root={tmp_path}", *[a for a in TINY if not a.startswith("physics.n_runs")], "physics.n_runs=6"]
+    cfg = config_from_argv(args)
+    ensure_datasets(cfg, ["test"], progress=False)
+    scenes = perfect_scenes(read_dataset(cfg, "test", GEOMETRY_COLUMNS))
+    kills = []
+
+    def killer():
+        deadline = time.time() + 60
+        while time.time() < deadline and not kills:
+            pids = _simulate_workers()
+            if pids:
+                os.kill(pids[0], signal.SIGKILL)
+                kills.append(pids[0])
+            time.sleep(0.01)
+
+    t = threading.Thread(target=killer)
+    t.start()
+    killed = run_grid(cfg, scenes, model="ipe_perfect", force_scale=350.0, inputs_digest="kill", progress=False)
+    t.join()
+    assert kills, "no simulation worker was seen to kill"
+    clean = run_grid(config_from_argv([f"data_root={tmp_path}/clean", *args[1:]]), scenes, model="ipe_perfect",
+                     force_scale=350.0, inputs_digest="kill", progress=False)
+    assert killed.to_pylist() == clean.to_pylist()
