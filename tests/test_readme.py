@@ -19,3 +19,21 @@ def test_every_flow_the_readme_names_exists():
     assert "grid_sweep" in flows
     for name in flows:
         assert (ROOT / "flows" / f"{name}.py").exists(), name
+
+
+def test_schedule_pieces_run_the_grid_sweep_tagged_as_scheduled():
+    import yaml
+    sched = ROOT / "schedule"
+    cron = [l for l in (sched / "crontab.example").read_text().splitlines() if l and not l.startswith("#")]
+    assert len(cron) == 1 and "flows/grid_sweep.py tracking.scheduled=true" in cron[0]
+    assert "grid_sweep.py tracking.scheduled=true" in (sched / "physcene-grid-sweep.service").read_text()
+    assert "tracking.scheduled=true" in (sched / "ray_job_submit.sh").read_text()
+    job = yaml.safe_load((sched / "raycronjob.yaml").read_text())
+    assert job["apiVersion"] == "ray.io/v1" and job["kind"] == "RayCronJob"
+    assert len(job["spec"]["schedule"].split()) == 5
+    entry = job["spec"]["jobTemplate"]["entrypoint"]
+    assert "flows/grid_sweep.py" in entry and "ray.address=auto" in entry and "tracking.scheduled=true" in entry
+    # every key=value those entry points pass is a real config key
+    from conf import config_from_argv
+    keys = [a for a in entry.split() if "=" in a and not a.startswith("data_root=/shared")]
+    config_from_argv(keys)

@@ -1,0 +1,46 @@
+# Kubernetes: a weekly Experiment 1 rerun with KubeRay's RayCronJob (KubeRay >= 1.6, alpha).
+#   kubectl apply -f schedule/raycronjob.yaml
+# The image must contain this repository installed (pip install -e .) at /app; /shared must be a
+# volume every pod mounts (data root, reused across runs: finished stages are not recomputed).
+apiVersion: ray.io/v1
+kind: RayCronJob
+metadata:
+  name: physcene-grid-sweep
+spec:
+  schedule: "0 3 * * 1"
+  jobTemplate:
+    entrypoint: >-
+      python /app/flows/grid_sweep.py profile=paper ray.address=auto data_root=/shared/physcene
+      tracking.uri=http://mlflow.mlflow.svc:5000 tracking.scheduled=true
+    shutdownAfterJobFinishes: true
+    ttlSecondsAfterFinished: 3600
+    rayClusterSpec:
+      rayVersion: "2.60.0"
+      headGroupSpec:
+        rayStartParams: {}
+        template:
+          spec:
+            containers:
+              - name: ray-head
+                image: registry.example.org/physcene:latest
+                resources: {limits: {cpu: "2", memory: 8Gi}}
+                volumeMounts: [{name: shared, mountPath: /shared}]
+            volumes:
+              - name: shared
+                persistentVolumeClaim: {claimName: physcene-shared}
+      workerGroupSpecs:
+        - groupName: cpu
+          replicas: 8
+          minReplicas: 1
+          maxReplicas: 16
+          rayStartParams: {}
+          template:
+            spec:
+              containers:
+                - name: ray-worker
+                  image: registry.example.org/physcene:latest
+                  resources: {limits: {cpu: "8", memory: 16Gi}}
+                  volumeMounts: [{name: shared, mountPath: /shared}]
+              volumes:
+                - name: shared
+                  persistentVolumeClaim: {claimName: physcene-shared}
