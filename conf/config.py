@@ -19,7 +19,7 @@ CONF_DIR = Path(__file__).resolve().parent
 PROFILES = ("laptop", "paper")
 DATASET_NAMES = (
     "test", "train",
-    "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4",
+    "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "boundary_unstable",
     "transfer3", "transfer5",
 )
 
@@ -70,7 +70,7 @@ class StimuliConf:
     datasets: tuple = _f(DATASET_NAMES, "datasets make_stimuli writes", choices=DATASET_NAMES)
     n_test: int = _f(1000, "Experiment 1 test set: 4-block towers, exactly half stable", min=2)
     n_train: int = _f(200_000, "training pool: 4-block towers, natural stable fraction", min=1)
-    n_boundary: int = _f(100, "towers per boundary set (stable, visual instability 1..4)", min=1)
+    n_boundary: int = _f(100, "towers per boundary set (stable, visual instability 1..4; and barely unstable)", min=1)
     n_transfer: int = _f(200, "towers per transfer set (3 and 5 blocks), exactly half stable", min=2)
     chunk_size: int = _f(1000, "scenes per Ray task and per Parquet shard", min=1)
 
@@ -156,6 +156,8 @@ class CnnConf:
     cpus_per_worker: int = _f(1, "CPUs per Ray Train worker (its torch threads)", min=1)
     device: str = _f("auto", "auto = a GPU per worker when the Ray cluster has GPUs, else CPU",
                      choices=("auto", "cpu", "gpu"))
+    checkpoint_steps: int = _f(500, "report a Ray Train checkpoint at the end of the first epoch after this many "
+                               "SGD steps since the last one (and after the last epoch); 1 = every epoch", min=1)
     keep_checkpoints: bool = _f(False, "keep each training's Ray Train checkpoints after it is recorded")
 
 

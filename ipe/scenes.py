@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 from ipe.camera import CameraDistribution, sample_camera
 from ipe.seeding import rng_for
-from ipe.world import (is_stable, offset_sd_for, sample_boundary_tower, sample_labelled_tower, sample_tower,
-                       visual_instability)
+from ipe.world import (is_stable, offset_sd_for, sample_barely_unstable_tower, sample_boundary_tower,
+                       sample_labelled_tower, sample_tower, visual_instability)
 
-KINDS = ("pool", "balanced", "boundary")
+KINDS = ("pool", "balanced", "boundary", "barely_unstable")
 
 
 @dataclass(frozen=True)
@@ -22,7 +22,8 @@ class DatasetSpec:
     name: str
     n_blocks: int
     n_scenes: int
-    kind: str  # pool: natural stable fraction; balanced: exactly half stable; boundary: stable, fixed instability
+    kind: str  # pool: natural stable fraction; balanced: exactly half stable; boundary: stable, fixed
+    # instability; barely_unstable: unstable, a centre of mass just past an edge (looks stable)
     instability: float = 0.0  # boundary sets: the exact visual instability
     restricted_camera: bool = False  # Experiment 3: deviations seen side-on
     with_views: bool = False  # the IPE's three fixed views are rendered too (test sets)
@@ -39,6 +40,7 @@ def experiment_specs(n_test: int, n_train: int, n_boundary: int, n_transfer: int
         DatasetSpec("train", 4, n_train, "pool"),  # CNN training pool, disjoint streams from every test set
         *[DatasetSpec(f"boundary_vi{v}", 4, n_boundary, "boundary", instability=float(v), restricted_camera=True,
                       with_views=True) for v in (1, 2, 3, 4)],  # Experiment 3
+        DatasetSpec("boundary_unstable", 4, n_boundary, "barely_unstable", restricted_camera=True, with_views=True),
         DatasetSpec("transfer3", 3, n_transfer, "balanced", with_views=True),  # Experiment 4
         DatasetSpec("transfer5", 5, n_transfer, "balanced", with_views=True),
     ]
@@ -57,7 +59,10 @@ def make_scene(spec: DatasetSpec, index: int, seed: int, cameras: CameraDistribu
     elif spec.kind == "balanced":
         bx, by = sample_labelled_tower(tower_rng, spec.n_blocks, sd, stable=(index % 2 == 0))
     else:
-        bx, by, critical = sample_boundary_tower(tower_rng, spec.n_blocks, spec.instability, size)
+        if spec.kind == "boundary":
+            bx, by, critical = sample_boundary_tower(tower_rng, spec.n_blocks, spec.instability, size)
+        else:
+            bx, by, critical = sample_barely_unstable_tower(tower_rng, spec.n_blocks, size=size)
         facing = critical if spec.restricted_camera else None
     cam = sample_camera(camera_rng, bx, by, cameras, size, facing_across=facing)
     return {

@@ -111,3 +111,20 @@ def sample_boundary_tower(rng, n_blocks: int, instability: float, size: float = 
     v = np.stack([lengths * np.cos(angles), lengths * np.sin(angles)], axis=1)
     bx, by = tower_from_support_offsets(v)
     return bx, by, float(angle)
+
+
+def sample_barely_unstable_tower(rng, n_blocks: int, max_excess: float = 0.1, size: float = 1.0):
+    """An unstable tower that looks nearly stable (Experiment 3's test of the CNNs): one level's centre
+    of mass lies just past an edge of the block below (by 1 cm to max_excess), the other offsets are
+    small. Returns (block_x, block_y, critical_direction_radians)."""
+    k = rng.integers(n_blocks - 1)
+    axis = rng.integers(4) * np.pi / 2  # past one of the four edges
+    along = size / 2 + rng.uniform(0.01, max_excess)
+    across = rng.uniform(-0.2, 0.2) * size
+    lengths = 0.25 * size * np.sqrt(rng.uniform(0.0, 1.0, size=n_blocks - 1))
+    angles = rng.uniform(0.0, 2 * np.pi, size=n_blocks - 1)
+    v = np.stack([lengths * np.cos(angles), lengths * np.sin(angles)], axis=1)
+    c, s_ = np.cos(axis), np.sin(axis)
+    v[k] = [along * c - across * s_, along * s_ + across * c]
+    bx, by = tower_from_support_offsets(v)
+    return bx, by, float(axis)

@@ -37,7 +37,7 @@ def test_every_dataset_is_written_and_reads_back(made):
     root, manifests = made
     cfg = small_cfg(root)
     assert set(manifests) == {"test", "train", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4",
-                              "transfer3", "transfer5"}
+                              "boundary_unstable", "transfer3", "transfer5"}
     for name, m in manifests.items():
         t = read_dataset(cfg, name)
         assert t.num_rows == m["n_scenes"]
@@ -67,6 +67,8 @@ def test_test_sets_are_exactly_balanced_and_boundary_sets_exact(made):
     for v in (1, 2, 3, 4):
         t = read_dataset(cfg, f"boundary_vi{v}", ["stable", "visual_instability"]).to_pydict()
         assert all(t["stable"]) and np.allclose(t["visual_instability"], v)
+    t = read_dataset(cfg, "boundary_unstable", ["stable", "visual_instability"]).to_pydict()
+    assert not any(t["stable"]) and all(5 < v < 6.4 for v in t["visual_instability"])
 
 
 def test_training_pool_is_disjoint_from_the_test_sets(made):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from ipe.seeding import derive_seed, rng_for
-from ipe.world import (balanced_offset_sd, is_stable, offset_sd_for, sample_boundary_tower, sample_labelled_tower,
+from ipe.world import (balanced_offset_sd, sample_barely_unstable_tower, is_stable, offset_sd_for, sample_boundary_tower, sample_labelled_tower,
                        sample_tower, support_offsets, tower_from_support_offsets, visual_instability)
 
 
@@ -98,3 +98,15 @@ def test_seed_value_is_fixed_across_machines():
     a = rng_for(2016, "test", 0, "tower").normal(size=3)
     b = rng_for(2016, "test", 0, "tower").normal(size=3)
     np.testing.assert_array_equal(a, b)
+
+
+def test_barely_unstable_towers_fall_by_a_hair():
+    rng = rng_for("test", "barely")
+    for _ in range(200):
+        bx, by, _ = sample_barely_unstable_tower(rng, 4)
+        assert not is_stable(bx, by)
+        v = support_offsets(bx, by)
+        worst = np.abs(v).max()
+        assert 0.5 < worst <= 0.6  # just past an edge
+        assert (np.abs(v) > 0.5).any(axis=1).sum() == 1  # at one level only
+        assert 5.0 < visual_instability(bx, by) < 6.4
