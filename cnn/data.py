@@ -1,0 +1,172 @@
+"""Training subsets of the stimulus pool and a PyTorch IterableDataset that streams them from Parquet shards.
+
+Images are decoded batch by batch from the shards' `image_png` column; only a subset small enough for
+`cache_mb` keeps its decoded (resized, uint8) pixels between epochs. Every order and every flip comes from
+`rng_for(seed, ..., epoch)`, so epoch e is the same whether or not the run was interrupted before it.
+"""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from PIL import Image
+from torch.utils.data import IterableDataset
+
+from ipe.seeding import rng_for
+
+# ImageNet statistics: the pretrained AlexNet expects them, and they suit every network as well as any.
+MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class Source:
+    """Chosen rows of a dataset: its shard files in scene order and, per file, the local row indices."""
+    files: tuple[str, ...]
+    rows: tuple[tuple[int, ...], ...]
+
+    def __len__(self) -> int:
+        return sum(len(r) for r in self.rows)
+
+
+def shard_sizes(files) -> list[int]:
+    return [pq.ParquetFile(f).metadata.num_rows for f in files]
+
+
+def subset_indices(n_pool: int, size: int, seed: int, k: int) -> np.ndarray:
+    """Subset k of `size` scenes of the pool, sorted; the whole pool when size == n_pool."""
+    if not 0 < size <= n_pool:
+        raise ValueError(f"training size {size} must be between 1 and the pool size {n_pool}")
+    if size == n_pool:
+        return np.arange(n_pool)
+    return np.sort(rng_for(seed, "subset", size, k).choice(n_pool, size=size, replace=False))
+
+
+def make_source(files, indices=None) -> Source:
+    """The rows of the pool (global scene indices, default all) as (file, local rows)."""
+    files = tuple(str(f) for f in files)
+    sizes = shard_sizes(files)
+    starts = np.cumsum([0] + sizes)
+    idx = np.arange(starts[-1]) if indices is None else np.asarray(indices)
+    if len(idx) and (idx.min() < 0 or idx.max() >= starts[-1]):
+        raise IndexError(f"scene index out of range 0..{starts[-1] - 1}")
+    rows = tuple(tuple(int(i - a) for i in idx[(idx >= a) & (idx < b)]) for a, b in zip(starts[:-1], starts[1:]))
+    return Source(files, rows)
+
+
+def decode(png: bytes, size: int) -> np.ndarray:
+    """PNG -> (3, size, size) uint8; Pillow's bilinear resize filters when it shrinks (no aliasing)."""
+    img = Image.open(io.BytesIO(png)).convert("RGB")
+    if img.size != (size, size):
+        img = img.resize((size, size), Image.BILINEAR)
+    return np.asarray(img).transpose(2, 0, 1)
+
+
+def to_input(x: torch.Tensor) -> torch.Tensor:
+    """uint8 (N, 3, H, W) -> normalised float input."""
+    x = x.float().div_(255.0)
+    return (x - torch.from_numpy(MEAN)[:, None, None]) / torch.from_numpy(STD)[:, None, None]
+
+
+def read_rows(file: str, rows, columns=("image_png", "stable")) -> dict:
+    """The given local rows of one shard, in the given order, as Python lists per column."""
+    table = pq.read_table(file, columns=list(columns))
+    return {c: table.column(c).take(np.asarray(rows, dtype=np.int64)).to_pylist() for c in columns}
+
+
+def iter_in_order(source: Source, size: int, batch_size: int, with_ids: bool = False):
+    """Batches (x uint8, fall labels[, scene ids]) in scene order: evaluation."""
+    columns = ("image_png", "stable", "scene_id") if with_ids else ("image_png", "stable")
+    for f, rows in zip(source.files, source.rows):
+        for a in range(0, len(rows), batch_size):
+            d = read_rows(f, rows[a:a + batch_size], columns)
+            x = torch.from_numpy(np.stack([decode(p, size) for p in d["image_png"]]))
+            y = torch.tensor([not s for s in d["stable"]], dtype=torch.long)
+            yield (x, y, d["scene_id"]) if with_ids else (x, y)
+
+
+class TrainStream(IterableDataset):
+    """Shuffled, optionally mirrored training batches of a Source for one epoch (`set_epoch` picks it).
+
+    Mirroring a tower left-right keeps its stability, so a random horizontal flip is a label-preserving
+    augmentation. With `rank`/`world` each data-parallel worker takes every world-th batch, and all take the
+    same number of batches (DDP steps in lockstep)."""
+
+    def __init__(self, source: Source, size: int, batch_size: int, seed_parts: tuple, augment: bool = True,
+                 cache_mb: float = 1024.0, shuffle_shards: int = 8, rank: int = 0, world: int = 1):
+        self.source, self.size, self.batch_size = source, size, batch_size
+        self.seed_parts, self.augment = tuple(seed_parts), augment
+        self.shuffle_shards, self.rank, self.world = shuffle_shards, rank, world
+        self.epoch = 0
+        self.cached = len(source) * 3 * size * size <= cache_mb * 2**20
+        self._pixels = self._labels = None
+
+    def set_epoch(self, epoch: int):
+        self.epoch = epoch
+
+    def n_batches(self) -> int:
+        n = -(-len(self.source) // self.batch_size)
+        return n // self.world if self.world > 1 else n
+
+    def _fill_cache(self):
+        xs, ys = [], []
+        for x, y in iter_in_order(self.source, self.size, 256):
+            xs.append(x)
+            ys.append(y)
+        self._pixels, self._labels = torch.cat(xs), torch.cat(ys)
+
+    def _windows(self, rng):
+        """Groups of rows shuffled together: the cached subset as one group, else `shuffle_shards` shards at a
+        time, of which only the chosen rows' PNG bytes are held (decoding happens per batch)."""
+        if self.cached:
+            if self._pixels is None:
+                self._fill_cache()
+            yield rng.permutation(len(self._labels))
+            return
+        order = [i for i in rng.permutation(len(self.source.files)) if self.source.rows[i]]
+        for a in range(0, len(order), self.shuffle_shards):
+            pngs, labels = [], []
+            for i in order[a:a + self.shuffle_shards]:
+                d = read_rows(self.source.files[i], self.source.rows[i])
+                pngs += d["image_png"]
+                labels += [not s for s in d["stable"]]
+            perm = rng.permutation(len(pngs))
+            yield [(pngs[j], labels[j]) for j in perm]
+
+    def _load(self, part):
+        if self.cached:
+            idx = torch.as_tensor(np.asarray(part, dtype=np.int64))
+            return self._pixels[idx], self._labels[idx]
+        return (torch.from_numpy(np.stack([decode(p, self.size) for p, _ in part])),
+                torch.tensor([lab for _, lab in part], dtype=torch.long))
+
+    def _parts(self, rng):
+        """Lists of batch_size items (the last may be shorter); batches run across window boundaries."""
+        part = []
+        for window in self._windows(rng):
+            for item in window:
+                part.append(item)
+                if len(part) == self.batch_size:
+                    yield part
+                    part = []
+        if part:
+            yield part
+
+    def __iter__(self):
+        rng = rng_for(*self.seed_parts, "shuffle", self.epoch)
+        flips = rng_for(*self.seed_parts, "flip", self.epoch)
+        limit = self.n_batches() * self.world
+        for b, part in enumerate(self._parts(rng)):
+            if b >= limit:
+                return
+            flip = torch.from_numpy(flips.random(len(part)) < 0.5) if self.augment else None
+            if b % self.world != self.rank:  # another worker's batch: skip it undecoded
+                continue
+            x, y = self._load(part)
+            if flip is not None and flip.any():
+                x = x.clone()
+                x[flip] = x[flip].flip(-1)
+            yield x, y

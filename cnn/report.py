@@ -1,0 +1,110 @@
+"""Tables 2 and 3 (CNN rows beside the paper's) and Figure 3 (accuracy vs training size), from summaries.
+
+`summary` maps (network, train_size) to means over subsets (`test_acc_all`, ..., and `<key>_sd`).
+"""
+from __future__ import annotations
+
+import csv
+import io
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+LABEL = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "AlexNet (pretrained)"}
+
+
+def paper_key(network: str, size: int, largest: int) -> str | None:
+    """The paper's row to compare with: its 1,000-image row, or its 200k row for our largest training set."""
+    if size == 1000:
+        return f"{network}(1000)"
+    if size == largest:
+        return f"{network}(200k)"
+    return None
+
+
+def _rows(summary, networks, not_run, published_rows, cols, ours):
+    """One row per (network, size) trained; one 'not run' row per network not run."""
+    rows = []
+    largest = max((n for _, n in summary), default=0)
+    for net in networks:
+        if net in not_run:
+            rows.append({"network": net, "train_size": "", "n_models": 0, **{c: "" for c in cols},
+                         "paper_row": "", **{f"paper_{c}": "" for c in cols}, "status": not_run[net]})
+            continue
+        for (n_net, n), s in sorted(summary.items()):
+            if n_net != net:
+                continue
+            key = paper_key(net, n, largest)
+            paper = published_rows.get(key) if key else None
+            rows.append({"network": net, "train_size": n, "n_models": s["n_models"],
+                         **{c: round(ours(s, c), 1) for c in cols}, "paper_row": key if paper else "",
+                         **{f"paper_{c}": (v if paper else "") for c, v in zip(cols, paper or [None] * len(cols))},
+                         "status": "trained"})
+    return rows
+
+
+def table2(summary, networks, not_run, published) -> list[dict]:
+    """Accuracy (%) on the stable, unstable and all 4-block test images."""
+    m = {"stable": "test_acc_stable", "unstable": "test_acc_unstable", "all": "test_acc_all"}
+    return _rows(summary, networks, not_run, published["table2_asymmetry"]["rows"], ["stable", "unstable", "all"],
+                 lambda s, c: s[m[c]])
+
+
+def table3(summary, networks, not_run, published) -> list[dict]:
+    """Accuracy (%) on 3-, 4- and 5-block test images (trained on 4 blocks only) and their average."""
+    m = {"3": "transfer3_acc_all", "4": "test_acc_all", "5": "transfer5_acc_all"}
+
+    def ours(s, c):
+        return sum(s[v] for v in m.values()) / 3 if c == "avg" else s[m[c]]
+    return _rows(summary, networks, not_run, published["table3_transfer"]["rows"], ["3", "4", "5", "avg"], ours)
+
+
+def to_csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return buf.getvalue()
+
+
+def to_markdown(rows: list[dict]) -> str:
+    if not rows:
+        return "(no rows)\n"
+    head = list(rows[0])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(str(r[h]) for h in head) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def figure3(summary, networks, not_run, published) -> bytes:
+    """Test accuracy vs training-set size: mean over subsets with +-1 sd bars, per network; the paper's
+    human and IPE(0.1, 40) accuracies as reference lines."""
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    for net in networks:
+        pts = sorted((n, s) for (k, n), s in summary.items() if k == net)
+        if not pts:
+            continue
+        xs = [n for n, _ in pts]
+        ax.errorbar(xs, [s["test_acc_all"] for _, s in pts], yerr=[s["test_acc_all_sd"] for _, s in pts],
+                    marker="o", capsize=3, label=LABEL.get(net, net))
+    rows = published["table2_asymmetry"]["rows"]
+    ax.axhline(rows["human"][2], color="k", ls="--", lw=1, label="human (paper)")
+    ax.axhline(rows["ipe(0.1,40)"][2], color="gray", ls=":", lw=1, label="IPE (0.1, 40) (paper)")
+    ax.axhline(50, color="lightgray", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("training images")
+    ax.set_ylabel("accuracy on the 4-block test set (%)")
+    title = "Experiment 2: CNNs vs training-set size"
+    if not_run:
+        title += "\n(" + "; ".join(f"{LABEL.get(k, k)} not run" for k in not_run) + ")"
+    ax.set_title(title, fontsize=9)
+    ax.set_ylim(40, 100)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
