@@ -12,3 +12,11 @@ vision:
 grid:
   sigma: [0.0, 0.05, 0.1, 0.15, 0.2]
   phi: [0, 35, 40, 45, 50]
+cnn:                  # Experiment 2 at laptop scale: ~10 trainings, minutes on two cores
+  sizes: [100, 500, 2000]
+  subsets: 2
+  alexnet_size: 96
+  epochs: 8
+  min_steps: 150
+  warmup_steps: 100
+  checkpoint_steps: 100

@@ -13,3 +13,12 @@ vision:
 grid:
   sigma: [0.0, 0.05, 0.1, 0.15, 0.2]
   phi: [0, 35, 40, 45, 50]
+cnn:
+  sizes: [100, 200, 500, 1000, 2000, 5000, 10000, 20000, 200000]   # Experiment 2; five subsets each below 200k
+  subsets: 5
+  lenet_size: 64
+  alexnet_size: 224
+  epochs: 10
+  min_steps: 2000
+  warmup_steps: 500
+  checkpoint_steps: 500
