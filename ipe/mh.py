@@ -150,7 +150,12 @@ def run_chains(log_likelihood, X0, n0, steps: int, rngs, prior: TowerPrior,
     levels = np.arange(M)[None, :]
     ci = np.arange(C)
 
+    # a likelihood may cache the current states (re-rendering only what a proposal changes): it is
+    # told which chains accepted
+    accept = getattr(log_likelihood, "accept", None)
     ll = np.asarray(log_likelihood(X, n), float)
+    if accept is not None:
+        accept(np.ones(C, bool))
     lp = prior.log_density(X, n)
     keep = np.arange(burn_in, steps, thin)
     S = len(keep)
@@ -191,6 +196,8 @@ def run_chains(log_likelihood, X0, n0, steps: int, rngs, prior: TowerPrior,
         llp = np.asarray(log_likelihood(Xp, np_), float)
         lpp = prior.log_density(Xp, np_)
         acc = log_u < beta * (llp - ll) + (lpp - lp) + log_q
+        if accept is not None:
+            accept(acc)
         proposed[ci, move] += 1
         accepted[ci[acc], move[acc]] += 1
         X[acc], n[acc], ll[acc], lp[acc] = Xp[acc], np_[acc], llp[acc], lpp[acc]

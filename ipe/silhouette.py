@@ -48,28 +48,68 @@ class SilhouetteRenderer:
             rows.append((ndc_y / proj[1, 1])[:, None] * up + forward)
             eyes.append(cam.eye)
         self.eyes = np.array(eyes)  # (V, 3)
-        self.col_dirs, self.row_dirs = np.array(cols), np.array(rows)  # (V, W, 3) each
+        # float32 halves the memory traffic of the slab test; t ~ 10 m is exact to ~1e-6 m
+        self.col_dirs, self.row_dirs = np.array(cols, np.float32), np.array(rows, np.float32)  # (V, W, 3)
         self._pv = np.array([c.projection_matrix() @ c.view_matrix() for c in self.cams])  # (V, 4, 4)
 
     @property
     def n_views(self) -> int:
         return len(self.cams)
 
-    def _pixel_boxes(self, bx, by):
-        """Pixel-space bounding boxes (B, V, M, 4: u_min, u_max, v_min, v_max) of every block."""
-        B, M = bx.shape
+    def _pixel_boxes(self, x, y, level):
+        """Pixel-space bounding boxes of single blocks (K,) in every view: four (K, V) arrays
+        u_min, u_max, v_min, v_max."""
         h = self.size / 2
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-        centres = np.stack([bx, by, np.broadcast_to((np.arange(M) + 0.5) * self.size, (B, M))], axis=-1)
-        pts = centres[:, :, None, :] + h * signs  # (B, M, 8, 3)
-        V = len(self.cams)
+        centres = np.stack([x, y, (level + 0.5) * self.size], axis=-1)
+        pts = centres[:, None, :] + h * signs  # (K, 8, 3)
+        V = self.n_views
         # one GEMM for every corner in every view (einsum was 5x slower here)
         clip = pts.reshape(-1, 3) @ self._pv[:, :, :3].transpose(2, 0, 1).reshape(3, V * 4)
-        clip = (clip + self._pv[:, :, 3].reshape(V * 4)).reshape(B, M, 8, V, 4)
-        u = (clip[..., 0] / clip[..., 3] + 1.0) * (self.width / 2)  # (B, M, 8, V)
+        clip = (clip + self._pv[:, :, 3].reshape(V * 4)).reshape(len(x), 8, V, 4)
+        u = (clip[..., 0] / clip[..., 3] + 1.0) * (self.width / 2)  # (K, 8, V)
         v = (1.0 - clip[..., 1] / clip[..., 3]) * (self.width / 2)
-        t = lambda a: a.transpose(0, 2, 1)  # (B, M, V) -> (B, V, M)
-        return t(u.min(2)), t(u.max(2)), t(v.min(2)), t(v.max(2))
+        return u.min(1), u.max(1), v.min(1), v.max(1)
+
+    def window_size(self, x, y, level) -> int:
+        """The window side that holds every one of these blocks uncut."""
+        umin, umax, vmin, vmax = self._pixel_boxes(x, y, level)
+        c = np.floor(umax - self.col_offset) - np.ceil(umin - self.col_offset)
+        r = np.floor(vmax - self.row_offset) - np.ceil(vmin - self.row_offset)
+        return int(min(self.width, max(1, c.max() + 1, r.max() + 1)))
+
+    def render_windows(self, x, y, level, S: int):
+        """Single blocks (K,) at (x, y, level) in every view, each inside an S x S window that starts
+        at its bounding box (kept inside the image): hits (K, V, S, S) bool, rows (K, V, S) and
+        cols (K, V, S) of the window's pixels."""
+        W = self.width
+        umin, umax, vmin, vmax = self._pixel_boxes(x, y, level)
+        # first pixel whose sample point lies inside the bounding box
+        c0 = np.clip(np.ceil(umin - self.col_offset).astype(int), 0, W - S)
+        r0 = np.clip(np.ceil(vmin - self.row_offset).astype(int), 0, W - S)
+        ar = np.arange(S)
+        rows, cols = r0[..., None] + ar, c0[..., None] + ar  # (K, V, S)
+        vi = np.arange(self.n_views)[None, :, None]
+        rd, cd = self.row_dirs[vi, rows], self.col_dirs[vi, cols]  # (K, V, S, 3)
+        h = self.size / 2
+        corner = (x - h, y - h, level * self.size)
+        t_in = t_out = None
+        for k in range(3):  # slab test, one axis at a time (small last axes are slow in numpy)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv = 1.0 / (rd[..., :, None, k] + cd[..., None, :, k])  # (K, V, S, S)
+            rel = (corner[k][:, None] - self.eyes[None, :, k])[..., None, None].astype(np.float32)
+            # a ray parallel to a slab gets -inf..inf inside it and an empty range outside
+            t1, t2 = rel * inv, (rel + np.float32(self.size)) * inv
+            lo_k, hi_k = np.minimum(t1, t2), np.maximum(t1, t2)
+            t_in = lo_k if t_in is None else np.maximum(t_in, lo_k)
+            t_out = hi_k if t_out is None else np.minimum(t_out, hi_k)
+        return (t_out >= t_in) & (t_out > 0), rows, cols
+
+    def flat_index(self, image, rows, cols) -> np.ndarray:
+        """Index (K, V, S, S) into masks (B, V, W, W).ravel() of window pixels; image (K,) = tower."""
+        W, V = self.width, self.n_views
+        start = (image[:, None] * V + np.arange(V)[None, :]) * (W * W)
+        return start[:, :, None, None] + rows[..., :, None] * W + cols[..., None, :]
 
     def render(self, bx, by, n_blocks) -> np.ndarray:
         """Masks (B, V, W, W) bool of towers bx, by (B, M) of which the first n_blocks (B,) exist.
@@ -79,100 +119,19 @@ class SilhouetteRenderer:
         bx, by = np.atleast_2d(np.asarray(bx, float)), np.atleast_2d(np.asarray(by, float))
         n_blocks = np.broadcast_to(np.asarray(n_blocks), bx.shape[:1])
         B, M = bx.shape
-        V, W = self.n_views, self.width
-        umin, umax, vmin, vmax = self._pixel_boxes(bx, by)
-        # first and last pixel whose sample point lies inside each bounding box
-        c_lo, c_hi = np.ceil(umin - self.col_offset).astype(int), np.floor(umax - self.col_offset).astype(int)
-        r_lo, r_hi = np.ceil(vmin - self.row_offset).astype(int), np.floor(vmax - self.row_offset).astype(int)
-        exists = np.arange(M)[None, :] < n_blocks[:, None]  # (B, M)
-        ex = np.broadcast_to(exists[:, None, :], (B, V, M))
-        out = np.zeros((B, V, W, W), bool)
+        W = self.width
+        out = np.zeros((B, self.n_views, W, W), bool)
+        tower, level = np.nonzero(np.arange(M)[None, :] < n_blocks[:, None])  # the blocks that exist
         self.extent = (0, 0, 0, 0)
-        if not ex.any():
+        if not len(tower):
             return out
-        # one window size for the whole batch: the largest box, so no block is ever cut
-        S = int(min(W, max(1, (c_hi - c_lo)[ex].max() + 1, (r_hi - r_lo)[ex].max() + 1)))
-        c0 = np.clip(c_lo, 0, W - S)
-        r0 = np.clip(r_lo, 0, W - S)
-        self.extent = (int(r0[ex].min()), int(r0[ex].max()) + S, int(c0[ex].min()), int(c0[ex].max()) + S)
-        # all levels at once: windows of one image may overlap, so hits are set, never or-ed in place
-        L = int(n_blocks.max())
-        ar = np.arange(S)
-        vi = np.arange(V)[None, :, None, None]
-        rows = r0[:, :, :L, None] + ar  # (B, V, L, S)
-        cols = c0[:, :, :L, None] + ar
-        rd, cd = self.row_dirs[vi, rows], self.col_dirs[vi, cols]  # (B, V, L, S, 3)
-        h = self.size / 2
-        corner = (bx[:, :L] - h, by[:, :L] - h, np.broadcast_to(np.arange(L) * self.size, (B, L)))
-        t_in = t_out = None
-        for k in range(3):  # slab test, one axis at a time (small last axes are slow in numpy)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                inv = 1.0 / (rd[..., :, None, k] + cd[..., None, :, k])  # (B, V, L, S, S)
-            rel = (corner[k][:, None, :] - self.eyes[None, :, k, None])[..., None, None]
-            # a ray parallel to a slab gets -inf..inf inside it and an empty range outside
-            t1, t2 = rel * inv, (rel + self.size) * inv
-            lo_k, hi_k = np.minimum(t1, t2), np.maximum(t1, t2)
-            t_in = lo_k if t_in is None else np.maximum(t_in, lo_k)
-            t_out = hi_k if t_out is None else np.minimum(t_out, hi_k)
-        hit = (t_out >= t_in) & (t_out > 0) & ex[:, :, :L, None, None]
-        img = (np.arange(B)[:, None] * V + np.arange(V)[None, :]) * (W * W)  # (B, V) flat image starts
-        idx = img[:, :, None, None, None] + rows[..., :, None] * W + cols[..., None, :]
-        out.reshape(-1)[idx[hit]] = True
-        return out
-        # one window size for the whole batch: the largest box, so no block is ever cut
-        S = int(min(W, max(1, (c_hi - c_lo)[ex].max() + 1, (r_hi - r_lo)[ex].max() + 1)))
-        c0 = np.clip(c_lo, 0, W - S)
-        r0 = np.clip(r_lo, 0, W - S)
-        self.extent = (int(r0[ex].min()), int(r0[ex].max()) + S, int(c0[ex].min()), int(c0[ex].max()) + S)
-        ar = np.arange(S)
-        vi = np.arange(V)[None, :, None]
-        img = (np.arange(B)[:, None] * V + np.arange(V)[None, :]) * (W * W)  # (B, V) flat image starts
-        flat = out.reshape(-1)
-        h = self.size / 2
-        for m in range(int(n_blocks.max())):  # one level at a time: no two windows share an image
-            rows = r0[:, :, m, None] + ar  # (B, V, S)
-            cols = c0[:, :, m, None] + ar
-            rd, cd = self.row_dirs[vi, rows], self.col_dirs[vi, cols]  # (B, V, S, 3)
-            corner = (bx[:, m] - h, by[:, m] - h, np.full(B, m * self.size))
-            t_in = t_out = None
-            for k in range(3):  # slab test, one axis at a time (small last axes are slow in numpy)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    inv = 1.0 / (rd[..., :, None, k] + cd[..., None, :, k])  # (B, V, S, S)
-                rel = (corner[k][:, None] - self.eyes[None, :, k])[:, :, None, None]
-                # a ray parallel to a slab gets -inf..inf inside it and an empty range outside
-                t1, t2 = rel * inv, (rel + self.size) * inv
-                lo_k, hi_k = np.minimum(t1, t2), np.maximum(t1, t2)
-                t_in = lo_k if t_in is None else np.maximum(t_in, lo_k)
-                t_out = hi_k if t_out is None else np.minimum(t_out, hi_k)
-            hit = (t_out >= t_in) & (t_out > 0) & ex[:, :, m, None, None]
-            idx = img[:, :, None, None] + rows[..., :, None] * W + cols[..., None, :]
-            flat[idx] |= hit
-        return out
-        # one window size for the whole batch: the largest box, so no block is ever cut
-        S = int(min(W, max(1, (c_hi - c_lo)[ex].max() + 1, (r_hi - r_lo)[ex].max() + 1)))
-        c0 = np.clip(c_lo, 0, W - S)
-        r0 = np.clip(r_lo, 0, W - S)
-        self.extent = (int(r0[ex].min()), int(r0[ex].max()) + S, int(c0[ex].min()), int(c0[ex].max()) + S)
-        ar = np.arange(S)
-        vi = np.arange(V)[None, :, None]
-        img = (np.arange(B)[:, None] * V + np.arange(V)[None, :]) * (W * W)  # (B, V) flat image starts
-        flat = out.reshape(-1)
-        h = self.size / 2
-        for m in range(int(n_blocks.max())):  # one level at a time: no two windows share an image
-            rows = r0[:, :, m, None] + ar  # (B, V, S)
-            cols = c0[:, :, m, None] + ar
-            d = self.row_dirs[vi, rows][..., :, None, :] + self.col_dirs[vi, cols][..., None, :, :]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                inv = 1.0 / d  # (B, V, S, S, 3)
-            lo = np.stack([bx[:, m] - h, by[:, m] - h, np.full(B, m * self.size)], axis=-1)  # (B, 3)
-            rel_lo = (lo[:, None, :] - self.eyes[None])[:, :, None, None, :]  # (B, V, 1, 1, 3)
-            t1 = rel_lo * inv  # a ray parallel to a slab gets -inf..inf inside it, an empty range outside
-            t2 = (rel_lo + self.size) * inv
-            t_in = np.minimum(t1, t2).max(-1)
-            t_out = np.maximum(t1, t2).min(-1)
-            hit = (t_out >= t_in) & (t_out > 0) & ex[:, :, m, None, None]
-            idx = img[:, :, None, None] + rows[..., :, None] * W + cols[..., None, :]
-            flat[idx] |= hit
+        x, y = bx[tower, level], by[tower, level]
+        S = self.window_size(x, y, level)  # one size for the batch: the largest box, none cut
+        hit, rows, cols = self.render_windows(x, y, level, S)
+        self.extent = (int(rows[..., 0].min()), int(rows[..., -1].max()) + 1,
+                       int(cols[..., 0].min()), int(cols[..., -1].max()) + 1)
+        # windows of one image may overlap, so hits are set, never or-ed in place
+        out.reshape(-1)[self.flat_index(tower, rows, cols)[hit]] = True
         return out
 
 

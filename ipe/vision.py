@@ -82,10 +82,15 @@ def blur(masks: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 class TowerLikelihood:
-    """log p(observations | tower) for C chains at once, chain c seeing observation c (V, W, W)."""
+    """log p(observations | tower) for C chains at once, chain c seeing observation c (V, W, W).
+
+    Incremental: it keeps each chain's current tower (the last accepted state, see `accept`) as
+    per-block windows and per-pixel block counts, so a proposal re-renders only the blocks that
+    differ from it (one for move_block and birth, none for death) and the union is count > 0.
+    `full(X, n)` renders from scratch; the two agree exactly (tested)."""
 
     def __init__(self, renderer: SilhouetteRenderer, observations: np.ndarray, blur_sigma: float,
-                 pixel_sd: float):
+                 pixel_sd: float, max_blocks: int = 6):
         obs = np.asarray(observations, np.float32)
         if obs.ndim != 4 or obs.shape[1:] != (renderer.n_views, renderer.width, renderer.width):
             raise ObservationError(f"observations: expected (C, {renderer.n_views}, {renderer.width}, "
@@ -98,24 +103,92 @@ class TowerLikelihood:
         sq = (self.obs_blur.astype(np.float64) ** 2).sum(1)
         self._integral = np.zeros((sq.shape[0], sq.shape[1] + 1, sq.shape[2] + 1))
         self._integral[:, 1:, 1:] = sq.cumsum(1).cumsum(2)
+        # One window side for every cached block: grown (and the cache re-rendered) whenever a
+        # proposal needs a larger one, so no block is ever cut and windows stay tight.
+        self.S = 1
+        C, V, W, S = obs.shape[0], renderer.n_views, renderer.width, self.S
+        self.X, self.n = np.zeros((C, max_blocks, 2)), np.zeros(C, int)  # current state: no blocks
+        self.hits = np.zeros((C, max_blocks, V, S, S), bool)
+        self.rows = np.zeros((C, max_blocks, V, S), int)
+        self.cols = np.zeros((C, max_blocks, V, S), int)
+        self.counts = np.zeros((C, V, W, W), np.int16)
+        self._pending = None
 
     def _obs_sq_outside(self, r0, r1, c0, c1) -> np.ndarray:
         I = self._integral
         inside = I[:, r1, c1] - I[:, r0, c1] - I[:, r1, c0] + I[:, r0, c0]
         return I[:, -1, -1] - inside
 
-    def __call__(self, X: np.ndarray, n: np.ndarray) -> np.ndarray:
-        masks = self.renderer.render(X[..., 0], X[..., 1], n)
+    def _score(self, masks, extent) -> np.ndarray:
         W, h = self.renderer.width, self.half
-        ra, rb, ca, cb = self.renderer.extent
+        ra, rb, ca, cb = extent
         # The hypothesis is zero outside the crop, so its blur is zero outside the crop grown by the
         # kernel's reach: blur just that, and take the observation's part outside from the integral.
         ea, eb, fa, fb = max(0, ra - h), min(W, rb + h), max(0, ca - h), min(W, cb + h)
         crop = masks[:, :, ra:rb, ca:cb].astype(np.float32)
         bh = self.K[ea:eb, ra:rb] @ crop @ self.K[fa:fb, ca:cb].T
-        r = (bh - self.obs_blur[:, :, ea:eb, fa:fb]).reshape(len(X), -1)
+        r = (bh - self.obs_blur[:, :, ea:eb, fa:fb]).reshape(len(masks), -1)
         sse = np.einsum("ij,ij->i", r, r) + self._obs_sq_outside(ea, eb, fa, fb)
         return -0.5 * sse / self.pixel_sd ** 2
+
+    def full(self, X: np.ndarray, n: np.ndarray) -> np.ndarray:
+        masks = self.renderer.render(X[..., 0], X[..., 1], n)
+        return self._score(masks, self.renderer.extent)
+
+    def __call__(self, X: np.ndarray, n: np.ndarray) -> np.ndarray:
+        level = np.arange(X.shape[1])[None, :]
+        old, new = level < self.n[:, None], level < n[:, None]
+        changed = (old != new) | (new & (X != self.X).any(-1))
+        counts = self.counts.copy()
+        flat = counts.reshape(-1)
+        # Counts change level by level: one level's windows lie in different images, so fancy
+        # in-place adds see no repeated index (np.add.at handles repeats but was 10x slower).
+        ri, rl = np.nonzero(changed & old)  # blocks leaving their current place
+        if len(ri):
+            idx = self.renderer.flat_index(ri, self.rows[ri, rl], self.cols[ri, rl])
+            gone = self.hits[ri, rl]
+            for m in np.unique(rl):
+                sel = rl == m
+                flat[idx[sel]] -= gone[sel]
+        ai, al = np.nonzero(changed & new)  # blocks arriving
+        if len(ai):
+            need = self.renderer.window_size(X[ai, al, 0], X[ai, al, 1], al)
+            if need > self.S:
+                self._grow(need)
+        hit, rows, cols = self.renderer.render_windows(X[ai, al, 0], X[ai, al, 1], al, self.S)
+        if len(ai):
+            idx = self.renderer.flat_index(ai, rows, cols)
+            for m in np.unique(al):
+                sel = al == m
+                flat[idx[sel]] += hit[sel]
+        self._pending = (X.copy(), n.copy(), counts, ai, al, hit, rows, cols)
+        kept = new & ~changed
+        r_lo = [self.rows[..., 0][kept], rows[..., 0]]
+        c_lo = [self.cols[..., 0][kept], cols[..., 0]]
+        r_lo, c_lo = np.concatenate([a.ravel() for a in r_lo]), np.concatenate([a.ravel() for a in c_lo])
+        if not len(r_lo):
+            return self._score(counts > 0, (0, 0, 0, 0))
+        extent = (int(r_lo.min()), int(r_lo.max()) + self.S, int(c_lo.min()), int(c_lo.max()) + self.S)
+        return self._score(counts > 0, extent)
+
+    def _grow(self, S: int) -> None:
+        """Re-render the current towers' windows at side S (the counts do not change)."""
+        C, M, V = self.hits.shape[:3]
+        self.S = S
+        self.hits = np.zeros((C, M, V, S, S), bool)
+        self.rows, self.cols = np.zeros((C, M, V, S), int), np.zeros((C, M, V, S), int)
+        ci, cl = np.nonzero(np.arange(M)[None, :] < self.n[:, None])
+        if len(ci):
+            h, r, c = self.renderer.render_windows(self.X[ci, cl, 0], self.X[ci, cl, 1], cl, S)
+            self.hits[ci, cl], self.rows[ci, cl], self.cols[ci, cl] = h, r, c
+
+    def accept(self, accepted: np.ndarray) -> None:
+        """The chains in `accepted` (C,) bool moved to the towers of the last call."""
+        X, n, counts, ai, al, hit, rows, cols = self._pending
+        self.X[accepted], self.n[accepted], self.counts[accepted] = X[accepted], n[accepted], counts[accepted]
+        sel = accepted[ai]
+        ai, al = ai[sel], al[sel]
+        self.hits[ai, al], self.rows[ai, al], self.cols[ai, al] = hit[sel], rows[sel], cols[sel]
 
 
 @dataclass(frozen=True)
@@ -156,7 +229,7 @@ def infer_towers(observations: np.ndarray, cams: list[Camera], params: VisionPar
     drawing from rngs[c]."""
     col, row = pooled_offsets(params.pool)
     renderer = SilhouetteRenderer(cams, params.resolution, size=block_size, col_offset=col, row_offset=row)
-    like = TowerLikelihood(renderer, observations, params.blur_sigma, params.pixel_sd)
+    like = TowerLikelihood(renderer, observations, params.blur_sigma, params.pixel_sd, params.max_blocks)
     prior = params.prior()
     X0, n0 = initial_states(like, prior)
     return run_chains(like, X0, n0, params.steps, rngs, prior, proposals, burn_in=params.burn_in,

@@ -9,7 +9,7 @@ from ipe.camera import fixed_views
 from ipe.mh import MOVES, Proposals, TowerPrior, run_chains
 from ipe.render import TowerRenderer, encode_png
 from ipe.silhouette import SilhouetteRenderer, pooled_offsets, tower_masks
-from ipe.vision import (ObservationError, VisionParams, block_mask_from_rgb, infer_towers,
+from ipe.vision import (ObservationError, TowerLikelihood, VisionParams, block_mask_from_rgb, infer_towers,
                         observation_from_rgb, posterior_mean, posterior_n)
 from ipe.world import offset_sd_for, sample_labelled_tower, sample_tower
 
@@ -77,6 +77,30 @@ def test_pooled_observation_is_centred_on_the_hypothesis_pixels(renderer):
     assert np.abs(mass).max() < 0.06 and abs(np.mean(mass)) < 0.01
     assert np.abs(np.mean(shift["pooled"], 0)).max() < 0.1, np.mean(shift["pooled"], 0)
     assert np.abs(np.mean(shift["tiny"], 0)).min() > 0.15, np.mean(shift["tiny"], 0)
+
+
+def test_incremental_likelihood_equals_rendering_from_scratch(renderer):
+    """The cached likelihood (re-rendering only changed blocks, told which chains accepted) gives
+    the from-scratch value for every proposal of a real run, including births and deaths."""
+    rng = np.random.default_rng(4)
+    towers = [sample_tower(rng, n, 0.3) for n in (2, 3, 4, 5, 6, 4)]
+    like = TowerLikelihood(SilhouetteRenderer(CAMS, 64, 1.0, *pooled_offsets(2)), _observe(renderer, towers),
+                           2.0, 0.05, 6)
+    worst = []
+
+    class Checked:
+        def __call__(self, X, n):
+            a, b = like(X, n), like.full(X, n)
+            worst.append(np.abs(a - b).max() / np.abs(b).max())
+            return a
+
+        def accept(self, acc):
+            like.accept(acc)
+
+    res = run_chains(Checked(), np.zeros((6, 6, 2)), np.full(6, 3), 300, rngs(6, 2), PRIOR, Proposals(),
+                     burn_in=100, thin=10, anneal_steps=100)
+    assert max(worst) < 1e-5  # float32 blur of different crops: rounding only
+    assert res.accepted[:, MOVES.index("birth")].sum() + res.accepted[:, MOVES.index("death")].sum() > 0
 
 
 # ------------------------------------------------------------------ MH against exact posteriors
