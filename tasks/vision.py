@@ -9,7 +9,9 @@ after burn-in, thinned). scenes.parquet: one row per scene: status ("ok" or "err
 message, naming the scene and the bad field), the MAP tower, posterior n, and per move type the
 number of proposals and the acceptance rate. A scene with a bad input (missing view, corrupt PNG,
 wrong size) gets its error row; the other scenes of its chunk still run.
-Chain c of scene s draws from rng_for(seed, "ipe_vision", scene_id), whatever its chunk.
+Scene s's chain draws from rng_for(seed, "ipe_vision", scene_id), whatever its chunk; the same
+chunking reproduces rows exactly, a different one can differ only where float32 rounding of the
+batch's common blur crop flips an accept decision.
 """
 from __future__ import annotations
 
@@ -179,3 +181,13 @@ def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, 
             [j % S for j in range(n_per_scene)]
         out.append((sid, [towers[i] for i in pick]))
     return out
+
+
+def ipe_sweep(cfg: Config, name: str = "test", **sweep_kwargs):
+    """The full IPE on a dataset: the vision's posterior (computed once, reused) feeding the physics
+    sweep as model "ipe". Returns (sweep table, {scene_id: error}) - scenes whose input could not be
+    read are left out of the sweep and reported, not fatal."""
+    from tasks.physics import sweep
+    samples, rows = run_vision(cfg, name)
+    errors = {r["scene_id"]: r["error"] for r in rows.to_pylist() if r["status"] != "ok"}
+    return sweep(cfg, physics_scenes(samples, cfg.physics.n_runs), model="ipe", **sweep_kwargs), errors
