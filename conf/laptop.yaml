@@ -12,11 +12,12 @@ vision:
 grid:
   sigma: [0.0, 0.05, 0.1, 0.15, 0.2]
   phi: [0, 35, 40, 45, 50]
-cnn:                  # Experiment 2 at laptop scale: ~10 trainings, minutes on two cores
+cnn:                  # Experiment 2 at laptop scale: 10 trainings (+ pretrained AlexNet when weights are given)
   sizes: [100, 500, 2000]
   subsets: 2
   alexnet_size: 96
-  epochs: 8
-  min_steps: 150
-  warmup_steps: 100
+  batch_size: 32
+  epochs: 6
+  min_steps: 100
+  warmup_steps: 50
   checkpoint_steps: 100

@@ -1,0 +1,48 @@
+"""Experiment 2 (Figure 3) and the CNN rows of Tables 2 and 3: LeNet and AlexNet (scratch, pretrained)
+trained on sampled subsets of the stimulus pool, each training a Ray Train run, tracked in MLflow.
+
+Usage:
+    python flows/data_sweep.py                                   # laptop profile, ./data
+    python flows/data_sweep.py profile=paper data_root=/shared/data ray.address=auto
+    python flows/data_sweep.py cnn.networks=[lenet] cnn.sizes=[100,1000] cnn.subsets=3
+    python flows/data_sweep.py cnn.pretrained_weights=/models/alexnet-owt-7be5be79.pth
+    python flows/data_sweep.py --help                            # every key, default and meaning
+
+Makes the stimuli it needs (train, test, boundary, transfer sets) if missing. A killed sweep rerun with
+the same config resumes: finished trainings are reused, unfinished ones restart from their last epoch's
+checkpoint. Writes DATA_ROOT/cnn/reports/ (predictions.parquet, table2_cnn.*, table3_cnn.*, figure3.png,
+summary.json); the MLflow parent run has one child per training (and per network not run, with why).
+"""
+import json
+import sys
+import time
+from pathlib import Path
+
+from conf.cli import parse_cli
+from tasks import cnn
+from tasks.runtime import init_ray
+from tasks.stimuli import ensure_datasets
+from tasks.tracking import flow_run, ui_command
+
+PUBLISHED = Path("/work/shared/reference/zhang2016_results.json")
+
+
+def main(argv=None, published: Path = PUBLISHED):
+    cfg = parse_cli(argv, __doc__)
+    cnn.plan(cfg)  # every config error before any compute
+    init_ray(cfg.ray)
+    t0 = time.perf_counter()
+    ensure_datasets(cfg, ["train", *cnn.EVAL_SETS])
+    with flow_run(cfg, "data_sweep") as run:
+        sweep = cnn.run_sweep(cfg, run)
+        paths = cnn.write_reports(cfg, sweep, json.loads(Path(published).read_text()))
+        for p in paths.values():
+            run.log_artifact(p, "reports")
+        run.log_metrics({"sweep_seconds": time.perf_counter() - t0, "n_trainings": len(sweep["records"])})
+    print((paths["table2_cnn_md"]).read_text())
+    print(f"reports in {paths['figure3'].parent}; done in {time.perf_counter() - t0:.0f} s; {ui_command(cfg)}")
+    return sweep, paths
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

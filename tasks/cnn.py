@@ -1,0 +1,355 @@
+"""Experiment 2 on Ray Train: every (network, training size, subset) trains as its own TorchTrainer run.
+
+The driver checks the config, plans the trainings and runs as many TorchTrainers at once as the cluster
+holds (driver threads, each blocking in `fit()`; Ray places the workers). Each training reports a
+checkpoint every epoch under DATA_ROOT/cnn/ray/<training>; a killed sweep rerun with the same config gives
+every unfinished training the same RunConfig(storage_path, name), so Ray Train hands it its latest
+checkpoint and it resumes there. A finished training's record (history, predictions) is written by the
+driver under DATA_ROOT/cnn/trials/ and is reused as is. Workers never log to MLflow; the driver does.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import shutil
+import tempfile
+import threading
+import time
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import ray
+import ray.train
+import ray.train.torch
+import torch
+
+from cnn.data import TrainStream, make_source, shard_sizes, subset_indices
+from cnn.evaluate import accuracy, predict
+from cnn.networks import AlexNet, load_pretrained, read_weights
+from cnn.train import TrainSpec, epochs_for, new_model, new_optimizer, restore, state, train_epoch
+from conf import Config, ConfigError
+from tasks import store
+from tasks.stimuli import dataset_files, dataset_fingerprint
+
+EVAL_SETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "transfer3", "transfer5")
+PRED_SCHEMA = pa.schema([("scene_id", pa.string()), ("dataset", pa.string()), ("model", pa.string()),
+                         ("network", pa.string()), ("train_size", pa.int64()), ("subset", pa.int32()),
+                         ("stable", pa.bool_()), ("p_fall", pa.float64()), ("pred_fall", pa.bool_())])
+
+
+@dataclass(frozen=True)
+class Trial:
+    network: str
+    size: int
+    subset: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.network}-n{self.size}-s{self.subset}"
+
+
+# ------------------------------------------------------------------ config and plan (before any compute)
+
+def sizes(cfg: Config) -> list[int]:
+    out = []
+    for i, s in enumerate(cfg.cnn.sizes):
+        if s != int(s):
+            raise ConfigError(f"cnn.sizes[{i}]: a training size must be a whole number, got {s!r}")
+        if s > cfg.stimuli.n_train:
+            raise ConfigError(f"cnn.sizes[{i}]: {int(s)} is larger than the training pool "
+                              f"(stimuli.n_train = {cfg.stimuli.n_train})")
+        out.append(int(s))
+    if len(set(out)) != len(out):
+        raise ConfigError(f"cnn.sizes: repeated size in {out}")
+    return sorted(out)
+
+
+def pretrained_status(cfg: Config) -> str | None:
+    """None when the pretrained AlexNet can run; else the reason it is not run. A file that is there but is
+    not an AlexNet state dict is an error, raised here before any training."""
+    path = cfg.cnn.pretrained_weights
+    if not path:
+        return "not run: cnn.pretrained_weights is '' (no ImageNet AlexNet weights file given; nothing is downloaded)"
+    if not Path(path).is_file():
+        return f"not run: cnn.pretrained_weights file {path} does not exist (nothing is downloaded)"
+    try:
+        load_pretrained(AlexNet(), read_weights(path))
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same config error
+        raise ConfigError(f"cnn.pretrained_weights: {path} is not a usable AlexNet state dict ({e})") from None
+    return None
+
+
+def plan(cfg: Config) -> tuple[list[Trial], dict[str, str]]:
+    """The trainings to run, and the networks not run with their reason."""
+    ns = sizes(cfg)
+    not_run = {}
+    if "alexnet_pretrained" in cfg.cnn.networks:
+        reason = pretrained_status(cfg)
+        if reason:
+            not_run["alexnet_pretrained"] = reason
+    trials = [Trial(net, n, k) for net in cfg.cnn.networks if net not in not_run for n in ns
+              for k in range(1 if n == cfg.stimuli.n_train else cfg.cnn.subsets)]
+    return trials, not_run
+
+
+def train_spec(cfg: Config, t: Trial) -> TrainSpec:
+    c = cfg.cnn
+    lr = {"lenet": c.lr_lenet, "alexnet": c.lr_alexnet, "alexnet_pretrained": c.lr_finetune}[t.network]
+    return TrainSpec(network=t.network, image_size=c.lenet_size if t.network == "lenet" else c.alexnet_size,
+                     lr=lr, momentum=c.momentum, weight_decay=c.weight_decay, batch_size=c.batch_size,
+                     epochs=epochs_for(t.size, c.batch_size, c.epochs, c.min_steps), warmup_steps=c.warmup_steps,
+                     clip_norm=c.clip_norm, augment=c.augment, seed_parts=(cfg.seed, t.network, t.size, t.subset))
+
+
+def use_gpu(cfg: Config) -> bool:
+    gpus = ray.cluster_resources().get("GPU", 0)
+    if cfg.cnn.device == "gpu" and gpus < cfg.cnn.num_workers:
+        raise ConfigError(f"cnn.device: 'gpu' asks for {cfg.cnn.num_workers} GPU(s) per training, "
+                          f"the Ray cluster has {gpus:g}")
+    return cfg.cnn.device != "cpu" and gpus >= cfg.cnn.num_workers
+
+
+def concurrency(cfg: Config, gpu: bool) -> int:
+    """Trainings at once: as many worker groups as the cluster holds."""
+    res = ray.cluster_resources()
+    if gpu:
+        return max(1, int(res.get("GPU", 0)) // cfg.cnn.num_workers)
+    return max(1, int(res.get("CPU", 1)) // (cfg.cnn.num_workers * cfg.cnn.cpus_per_worker))
+
+
+def trial_digest(cfg: Config, t: Trial, spec: TrainSpec) -> str:
+    """What a training's result depends on: its spec, the pool and the evaluation sets."""
+    recipe = {"spec": spec.as_params(), "trial": [t.network, t.size, t.subset],
+              "pool": dataset_fingerprint(cfg, "train"),
+              "eval": {n: dataset_fingerprint(cfg, n) for n in EVAL_SETS}, "cache_mb": cfg.cnn.cache_mb,
+              "weights": cfg.cnn.pretrained_weights if t.network == "alexnet_pretrained" else ""}
+    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def cnn_dir(cfg: Config) -> Path:
+    return (Path(cfg.data_root) / "cnn").resolve()
+
+
+# ------------------------------------------------------------------ the Ray Train worker
+
+def train_loop(config: dict):
+    """One training on one Ray Train worker: resume from the latest checkpoint if any, report a checkpoint
+    each epoch, and after the last epoch (rank 0) predict on every evaluation set into that checkpoint."""
+    torch.set_num_threads(config["threads"])
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    spec = TrainSpec(**{**config["spec"], "seed_parts": tuple(config["spec"]["seed_parts"])})
+    device = ray.train.torch.get_device() if config["use_gpu"] else torch.device("cpu")
+    pretrained = read_weights(config["weights"]) if spec.network == "alexnet_pretrained" else None
+    model = new_model(spec, pretrained)
+    opt = new_optimizer(spec, model)
+    first, step, history = 0, 0, []
+    ckpt = ray.train.get_checkpoint()
+    if ckpt:
+        with ckpt.as_directory() as d:
+            first, step, history = restore(model, opt, torch.load(Path(d) / "state.pt", weights_only=False))
+    model = ray.train.torch.prepare_model(model) if world > 1 or config["use_gpu"] else model
+    stream = TrainStream(make_source(config["train_files"], config["indices"]), spec.image_size, spec.batch_size,
+                         spec.seed_parts, spec.augment, config["cache_mb"], rank=rank, world=world)
+    last = spec.epochs - 1 if config.get("stop_after") is None else min(spec.epochs - 1, config["stop_after"])
+    epochs = list(range(first, last + 1)) or ([spec.epochs - 1] if first >= spec.epochs else [])
+    last_saved = step
+    for epoch in epochs:
+        if epoch >= first:  # (an already finished run only re-reports its last epoch)
+            stream.set_epoch(epoch)
+            metrics, step = train_epoch(spec, model, opt, stream, epoch, step, device)
+            history.append({"epoch": epoch, **metrics})
+        # Checkpoints every `checkpoint_steps` (at an epoch's end) and at the end: a 100-image set has
+        # hundreds of tiny epochs, and an AlexNet checkpoint (weights + momentum) is ~460 MB.
+        if step - last_saved < config["checkpoint_steps"] and epoch not in (last, spec.epochs - 1):
+            ray.train.report({**history[-1], "finished": False})
+            continue
+        last_saved = step
+        with tempfile.TemporaryDirectory() as d:
+            checkpoint = None
+            if rank == 0:
+                torch.save(state(model, opt, epoch, step, history), Path(d) / "state.pt")
+                if epoch == spec.epochs - 1:
+                    evaluate_into(model, config["eval_files"], spec.image_size, device, Path(d))
+                checkpoint = ray.train.Checkpoint.from_directory(d)
+            ray.train.report({**history[-1], "finished": epoch == spec.epochs - 1}, checkpoint=checkpoint)
+
+
+def evaluate_into(model, eval_files: dict, image_size: int, device, folder: Path):
+    cols = {"dataset": [], "scene_id": [], "stable": [], "p_fall": []}
+    for name, files in eval_files.items():
+        out = predict(model, make_source(files), image_size, device=device)
+        cols["dataset"] += [name] * len(out["scene_id"])
+        cols["scene_id"] += out["scene_id"]
+        cols["stable"] += out["stable"].tolist()
+        cols["p_fall"] += out["p_fall"].tolist()
+    pq.write_table(pa.table(cols), folder / "predictions.parquet")
+
+
+def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -> dict:
+    """Fit (or resume) one training with a TorchTrainer; returns its record (without MLflow)."""
+    spec = train_spec(cfg, t)
+    digest = trial_digest(cfg, t, spec)
+    pool = dataset_files(cfg, "train")
+    indices = subset_indices(sum(shard_sizes(pool)), t.size, cfg.seed, t.subset)
+    config = {"spec": spec.as_params(), "train_files": [str(p) for p in pool], "indices": indices.tolist(),
+              "eval_files": {n: [str(p) for p in dataset_files(cfg, n)] for n in EVAL_SETS},
+              "cache_mb": cfg.cnn.cache_mb, "threads": cfg.cnn.cpus_per_worker, "use_gpu": gpu,
+              "weights": str(Path(cfg.cnn.pretrained_weights).resolve()) if cfg.cnn.pretrained_weights else "",
+              "stop_after": stop_after, "checkpoint_steps": cfg.cnn.checkpoint_steps}
+    name = f"{t.key}-{digest}"
+    trainer = ray.train.torch.TorchTrainer(
+        train_loop, train_loop_config=config,
+        scaling_config=ray.train.ScalingConfig(num_workers=cfg.cnn.num_workers, use_gpu=gpu,
+                                               resources_per_worker={"CPU": cfg.cnn.cpus_per_worker}),
+        run_config=ray.train.RunConfig(storage_path=str(cnn_dir(cfg) / "ray"), name=name,
+                                       checkpoint_config=ray.train.CheckpointConfig(num_to_keep=1)))
+    t0 = time.perf_counter()
+    result = trainer.fit()
+    seconds = time.perf_counter() - t0
+    with result.checkpoint.as_directory() as d:
+        saved = torch.load(Path(d) / "state.pt", weights_only=False)
+        preds = pq.read_table(Path(d) / "predictions.parquet") if (Path(d) / "predictions.parquet").exists() else None
+    return {"trial": t, "spec": spec, "digest": digest, "name": name, "history": saved["history"],
+            "weights": saved["model"], "predictions": preds, "fit_seconds": seconds,
+            "storage": cnn_dir(cfg) / "ray" / name}
+
+
+# ------------------------------------------------------------------ the driver: records, sweep, reports
+
+def trial_paths(cfg: Config, t: Trial, digest: str) -> tuple[Path, Path]:
+    base = cnn_dir(cfg) / "trials" / f"{t.key}-{digest}"
+    return base.with_suffix(".json"), base.with_suffix(".parquet")
+
+
+def record_trial(cfg: Config, rec: dict) -> dict:
+    """Write a finished training's predictions and summary (atomically), drop its Ray checkpoints."""
+    t = rec["trial"]
+    meta_path, pred_path = trial_paths(cfg, t, rec["digest"])
+    p = rec["predictions"]
+    n = p.num_rows
+    p_fall = np.asarray(p.column("p_fall").to_pylist(), float)
+    table = pa.table({"scene_id": p.column("scene_id"), "dataset": p.column("dataset"),
+                      "model": [t.key] * n, "network": [t.network] * n, "train_size": [t.size] * n,
+                      "subset": [t.subset] * n, "stable": p.column("stable"), "p_fall": p_fall,
+                      "pred_fall": p_fall > 0.5}, schema=PRED_SCHEMA)
+    store.write_parquet(table, pred_path)
+    meta = {"key": t.key, "network": t.network, "train_size": t.size, "subset": t.subset, "digest": rec["digest"],
+            "spec": rec["spec"].as_params(), "history": rec["history"], "fit_seconds": rec["fit_seconds"],
+            "metrics": trial_metrics(table)}
+    store.write_json(meta, meta_path)
+    if not cfg.cnn.keep_checkpoints:
+        shutil.rmtree(rec["storage"], ignore_errors=True)
+    return meta
+
+
+def trial_metrics(table: pa.Table) -> dict:
+    """Accuracy (%) on every evaluation set: test_acc_all/stable/unstable, <set>_acc_all ..."""
+    d = table.select(["dataset", "stable", "p_fall"]).to_pydict()
+    ds, st, pf = np.array(d["dataset"]), np.array(d["stable"]), np.array(d["p_fall"])
+    out = {}
+    for name in EVAL_SETS:
+        m = ds == name
+        for k, v in accuracy(st[m], pf[m]).items():
+            if not math.isnan(v):  # e.g. the boundary sets hold no unstable towers
+                out[f"{name}_{k}"] = v
+    return out
+
+
+def run_sweep(cfg: Config, run=None, progress=print, stop_after: int | None = None) -> dict:
+    """Every planned training, finished ones reused; each logged as an MLflow child of `run` (a FlowRun)."""
+    trials, not_run = plan(cfg)
+    gpu = use_gpu(cfg)
+    width = concurrency(cfg, gpu)
+    settings = {"device": "gpu" if gpu else "cpu", "concurrent_trainings": width, "n_trainings": len(trials)}
+    if run is not None:
+        run.set_tags({"cnn_device": settings["device"], "cnn_concurrency": width,
+                      **{f"not_run.{k}": v for k, v in not_run.items()}})
+        for net, reason in not_run.items():  # visible in the UI beside the trained ones
+            run.child(f"{net}-not-run", {"network": net, "reason": reason}, tags={"status": "not_run",
+                                                                               "reason": reason})
+    records, todo = [], []
+    for t in trials:
+        meta_path, _ = trial_paths(cfg, t, trial_digest(cfg, t, train_spec(cfg, t)))
+        if meta_path.exists():
+            records.append(store.read_json(meta_path))
+        else:
+            todo.append(t)
+    progress(f"{len(trials)} trainings ({len(records)} already done), {width} at a time on {settings['device']}")
+    for meta in records:
+        _log_child(cfg, run, meta, settings, reused=True)
+    lock = threading.Lock()
+    with ThreadPoolExecutor(max_workers=width) as pool:
+        pending = {pool.submit(fit_trial, cfg, t, gpu, stop_after): t for t in todo}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                t = pending.pop(fut)
+                rec = fut.result()  # a failed training stops the sweep here; its checkpoints stay for a rerun
+                if rec["predictions"] is None:
+                    continue  # stopped early on purpose (stop_after): nothing to record yet
+                with lock:
+                    meta = record_trial(cfg, rec)
+                    _log_child(cfg, run, meta, settings, reused=False)
+                records.append(meta)
+                m = meta["metrics"]
+                progress(f"  {t.key:28s} test {m['test_acc_all']:5.1f}%  ({meta['fit_seconds']:.0f} s)")
+    return {"records": records, "not_run": not_run, "settings": settings}
+
+
+def _log_child(cfg, run, meta: dict, settings: dict, reused: bool):
+    if run is None:
+        return
+    hist = meta["history"]
+    params = {"network": meta["network"], "train_size": meta["train_size"], "subset": meta["subset"],
+              "digest": meta["digest"], "pool_size": cfg.stimuli.n_train, **meta["spec"],
+              "num_workers": cfg.cnn.num_workers, "cpus_per_worker": cfg.cnn.cpus_per_worker,
+              "cache_mb": cfg.cnn.cache_mb, "optimizer": "SGD", **settings}
+    history = {k: [h[k] for h in hist] for k in ("train_loss", "train_acc", "lr", "clipped_frac", "images_per_s",
+                                                   "epoch_seconds")}
+    metrics = {**meta["metrics"], "fit_seconds": meta["fit_seconds"], "epochs_run": len(hist)}
+    run.child(meta["key"], params, metrics, tags={"status": "finished", "reused": str(reused).lower()},
+              metric_history=history)
+
+
+def summarize(records: list[dict]) -> dict:
+    """Mean and sd over subsets per (network, size) of every metric."""
+    groups: dict = {}
+    for r in records:
+        groups.setdefault((r["network"], r["train_size"]), []).append(r["metrics"])
+    out = {}
+    for (net, n), ms in sorted(groups.items()):
+        keys = ms[0].keys()
+        out[(net, n)] = {"n_models": len(ms), **{k: float(np.mean([m[k] for m in ms])) for k in keys},
+                         **{f"{k}_sd": float(np.std([m[k] for m in ms])) for k in keys}}
+    return out
+
+
+def write_reports(cfg: Config, sweep: dict, published: dict) -> dict[str, Path]:
+    """All predictions in one Parquet file, Tables 2 and 3 (CSV + Markdown) beside the paper's numbers,
+    Figure 3 (PNG) and a JSON summary, under DATA_ROOT/cnn/reports/. Returns the paths."""
+    from cnn import report
+    out = cnn_dir(cfg) / "reports"
+    recs = sweep["records"]
+    paths = {}
+    parts = [pq.read_table(trial_paths(cfg, Trial(r["network"], r["train_size"], r["subset"]), r["digest"])[1])
+             for r in recs]
+    table = pa.concat_tables(parts) if parts else PRED_SCHEMA.empty_table()
+    paths["predictions"] = store.write_parquet(table, out / "predictions.parquet")
+    summary = summarize(recs)
+    networks = list(cfg.cnn.networks)
+    for name, rows in (("table2_cnn", report.table2(summary, networks, sweep["not_run"], published)),
+                       ("table3_cnn", report.table3(summary, networks, sweep["not_run"], published))):
+        paths[name + "_csv"] = store.write_text(report.to_csv(rows), out / f"{name}.csv")
+        paths[name + "_md"] = store.write_text(report.to_markdown(rows), out / f"{name}.md")
+    paths["figure3"] = store.write_bytes(report.figure3(summary, networks, sweep["not_run"], published),
+                                         out / "figure3.png")
+    paths["summary"] = store.write_json({"settings": sweep["settings"], "not_run": sweep["not_run"],
+                                         "groups": [{"network": k[0], "train_size": k[1], **v}
+                                                    for k, v in summary.items()]}, out / "summary.json")
+    return paths

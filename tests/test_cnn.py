@@ -1,0 +1,175 @@
+"""CNNs end to end on real stimuli: networks, streaming data, exact resume, Ray Train sweep with MLflow."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from cnn.data import TrainStream, make_source, subset_indices
+from cnn.networks import AlexNet, LeNet, load_pretrained, read_weights
+from cnn.train import TrainSpec, fit
+from conf import ConfigError, config_from_argv
+from tasks import cnn as tcnn
+from tasks.stimuli import dataset_files, ensure_datasets
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "flows"))
+import data_sweep  # noqa: E402
+
+STIMULI = ["stimuli.n_train=1000", "stimuli.n_test=200", "stimuli.n_boundary=4", "stimuli.n_transfer=6",
+           "stimuli.chunk_size=250", "render.image_size=64", "render.view_size=16"]
+# LeNet at 40 px, 10 epochs over 1,000 images: ~30 s on one core, the whole sweep path for real.
+SWEEP = ["cnn.networks=[lenet,alexnet_pretrained]", "cnn.sizes=[1000]", "cnn.lenet_size=40", "cnn.epochs=10",
+         "cnn.min_steps=0", "cnn.warmup_steps=100", "cnn.batch_size=32"]
+
+
+def cfg_for(root, *extra):
+    return config_from_argv([f"data_root={root}", *STIMULI, *extra])
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory, ray_session):
+    root = tmp_path_factory.mktemp("cnn")
+    ensure_datasets(cfg_for(root), ["train", *tcnn.EVAL_SETS], progress=False)
+    return root
+
+
+# ------------------------------------------------------------------ networks
+
+# torchvision.models.alexnet().state_dict(): names and shapes, written out (torchvision is not installed).
+TORCHVISION_ALEXNET = {
+    "features.0.weight": (64, 3, 11, 11), "features.0.bias": (64,),
+    "features.3.weight": (192, 64, 5, 5), "features.3.bias": (192,),
+    "features.6.weight": (384, 192, 3, 3), "features.6.bias": (384,),
+    "features.8.weight": (256, 384, 3, 3), "features.8.bias": (256,),
+    "features.10.weight": (256, 256, 3, 3), "features.10.bias": (256,),
+    "classifier.1.weight": (4096, 9216), "classifier.1.bias": (4096,),
+    "classifier.4.weight": (4096, 4096), "classifier.4.bias": (4096,),
+    "classifier.6.weight": (1000, 4096), "classifier.6.bias": (1000,),
+}
+
+
+def test_alexnet_loads_a_torchvision_state_dict_but_its_head(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    imagenet = {k: torch.randn(s, generator=g) for k, s in TORCHVISION_ALEXNET.items()}
+    model = AlexNet()
+    assert set(model.state_dict()) == set(TORCHVISION_ALEXNET)
+    head = model.classifier[6].weight.detach().clone()
+    torch.save(imagenet, tmp_path / "alexnet.pth")
+    loaded = load_pretrained(model, read_weights(tmp_path / "alexnet.pth"))
+    assert len(loaded) == 14
+    for k in loaded:
+        assert torch.equal(model.state_dict()[k], imagenet[k]), k
+    assert model.classifier[6].weight.shape == (2, 4096) and torch.equal(model.classifier[6].weight, head)
+    assert model(torch.zeros(1, 3, 96, 96)).shape == (1, 2)
+    bad = dict(imagenet, **{"features.3.weight": torch.zeros(192, 64, 3, 3)})
+    with pytest.raises(ValueError, match="features.3.weight"):
+        load_pretrained(AlexNet(), bad)
+    # through the config: a usable file runs, an absent one is 'not run' with its reason, a bad one is an error
+    assert tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path / 'alexnet.pth'}")) is None
+    assert "does not exist" in tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path}/x"))
+    torch.save({"features.0.weight": torch.zeros(1)}, tmp_path / "bad.pth")
+    with pytest.raises(ConfigError, match="cnn.pretrained_weights"):
+        tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path / 'bad.pth'}"))
+    assert LeNet(64)(torch.zeros(2, 3, 64, 64)).shape == (2, 2)
+
+
+def test_config_errors_name_the_key(tmp_path):
+    with pytest.raises(ConfigError, match=r"cnn.sizes\[1\]"):
+        tcnn.sizes(cfg_for(tmp_path, "cnn.sizes=[100,5000]"))
+    with pytest.raises(ConfigError, match="cnn.networks"):
+        cfg_for(tmp_path, "cnn.networks=[resnet]")
+    with pytest.raises(ConfigError, match="cnn.lr_alexnet"):
+        cfg_for(tmp_path, "cnn.lr_alexnet=0")
+
+
+# ------------------------------------------------------------------ data and resuming
+
+def test_subsets_are_seeded_and_the_stream_covers_them(data_root):
+    cfg = cfg_for(data_root)
+    a, b = subset_indices(1000, 100, cfg.seed, 0), subset_indices(1000, 100, cfg.seed, 1)
+    assert np.array_equal(a, subset_indices(1000, 100, cfg.seed, 0)) and not np.array_equal(a, b)
+    assert len(set(a)) == 100 and np.array_equal(subset_indices(1000, 1000, cfg.seed, 0), np.arange(1000))
+    src = make_source(dataset_files(cfg, "train"), a)
+    for cache_mb in (1024.0, 0.0):  # held decoded, and streamed from the shards
+        s = TrainStream(src, 32, 16, (cfg.seed, "x"), augment=False, cache_mb=cache_mb, shuffle_shards=2)
+        assert s.cached == (cache_mb > 0)
+        ys = [y for _, y in s]
+        assert sum(len(y) for y in ys) == 100 and len(ys) == s.n_batches() == 7
+    halves = [list(TrainStream(src, 32, 16, (cfg.seed, "x"), cache_mb=0, rank=r, world=2)) for r in (0, 1)]
+    assert len(halves[0]) == len(halves[1]) == 3
+
+
+def test_resumed_training_equals_an_uninterrupted_one(data_root, tmp_path):
+    cfg = cfg_for(data_root)
+    spec = TrainSpec("lenet", 32, 0.01, 0.9, 5e-4, 32, 3, 5, 5.0, True, (cfg.seed, "lenet", 200, 0))
+    src = make_source(dataset_files(cfg, "train"), subset_indices(1000, 200, cfg.seed, 0))
+
+    def stream():
+        return TrainStream(src, 32, 32, spec.seed_parts, True)
+    whole, hist = fit(spec, stream())
+    saved = []
+    fit(spec, stream(), on_epoch=lambda s: torch.save(s, tmp_path / f"e{s['epoch']}.pt") or saved.append(1),
+        stop_after=0)
+    assert saved == [1]
+    resumed, hist2 = fit(spec, stream(), saved=torch.load(tmp_path / "e0.pt", weights_only=False))
+    assert [h["epoch"] for h in hist2] == [0, 1, 2] and hist2[2]["train_loss"] == hist[2]["train_loss"]
+    for (k, v), w in zip(whole.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(v, w), k
+
+
+def test_ray_train_resumes_from_its_checkpoint(data_root):
+    """A TorchTrainer stopped after epoch 0, refit with the same RunConfig name, ends with the weights of a
+    plain uninterrupted loop."""
+    cfg = cfg_for(data_root, "cnn.sizes=[200]", "cnn.lenet_size=32", "cnn.epochs=3", "cnn.min_steps=0",
+                  "cnn.warmup_steps=5", "cnn.batch_size=32", "cnn.keep_checkpoints=true")
+    t = tcnn.Trial("lenet", 200, 0)
+    first = tcnn.fit_trial(cfg, t, gpu=False, stop_after=0)
+    assert first["predictions"] is None and [h["epoch"] for h in first["history"]] == [0]
+    rec = tcnn.fit_trial(cfg, t, gpu=False)
+    assert [h["epoch"] for h in rec["history"]] == [0, 1, 2] and rec["predictions"].num_rows == 200 + 16 + 12
+    spec = tcnn.train_spec(cfg, t)
+    torch.set_num_threads(1)  # the worker's thread count: same arithmetic, same bits
+    plain, _ = fit(spec, TrainStream(make_source(dataset_files(cfg, "train"), subset_indices(1000, 200, cfg.seed, 0)),
+                                     32, 32, spec.seed_parts, True))
+    for k, v in plain.state_dict().items():
+        assert torch.equal(v, rec["weights"][k]), k
+
+
+# ------------------------------------------------------------------ the sweep flow
+
+def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = [f"data_root={data_root}", *STIMULI, *SWEEP, f"tracking.uri={uri}"]
+    sweep, paths = data_sweep.main(args)
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name("data_sweep")
+    runs = client.search_runs([exp.experiment_id])
+    parent = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = {r.data.tags["mlflow.runName"]: r for r in runs if "mlflow.parentRunId" in r.data.tags}
+    assert len(parent) == 1 and parent[0].info.status == "FINISHED"
+    assert set(children) == {"lenet-n1000-s0", "alexnet_pretrained-not-run"}
+    assert all(c.data.tags["mlflow.parentRunId"] == parent[0].info.run_id for c in children.values())
+    lenet = children["lenet-n1000-s0"]
+    assert lenet.data.params["lr"] == "0.01" and lenet.data.params["network"] == "lenet"
+    assert lenet.data.params["train_size"] == "1000" and lenet.data.params["image_size"] == "40"
+    history = client.get_metric_history(lenet.info.run_id, "train_loss")
+    assert [m.step for m in history] == list(range(10)) and history[-1].value < history[0].value
+    # beats chance on 200 held-out, balanced test images (chance reaches 60% with p < 0.003)
+    assert lenet.data.metrics["test_acc_all"] > 60.0
+    assert "cnn.pretrained_weights" in children["alexnet_pretrained-not-run"].data.tags["reason"]
+    preds = pq.read_table(paths["predictions"]).to_pandas()
+    assert set(preds.columns) >= {"scene_id", "model", "train_size", "subset", "p_fall", "pred_fall"}
+    assert len(preds) == 200 + 4 * 4 + 2 * 6 and preds["p_fall"].between(0, 1).all()
+    assert (preds["pred_fall"] == (preds["p_fall"] > 0.5)).all()
+    test = preds[preds.dataset == "test"]
+    assert 100 * ((test.pred_fall != test.stable).mean()) == pytest.approx(lenet.data.metrics["test_acc_all"])
+    table2 = paths["table2_cnn_md"].read_text()
+    assert "not run" in table2 and "lenet(1000)" in table2
+    assert paths["figure3"].read_bytes()[:4] == b"\x89PNG"
+    # a rerun reuses the finished training (no refit) and logs it again under a new parent
+    sweep2, _ = data_sweep.main(args)
+    assert sweep2["records"][0]["metrics"] == sweep["records"][0]["metrics"]
+    assert len(client.search_runs([exp.experiment_id])) == 2 * len(runs)
