@@ -6,7 +6,7 @@
    (2..6 blocks) at the working resolution: mask IoU against its segmentation mask and against the
    mask read from its RGB image.
 2. Speed on one core (BLAS pinned to one thread): 5,000 MH steps on one scene (a batch of one chain)
-   and per scene when 64 scenes' chains run together; a naive sampler that renders every proposal
+   and per scene when 64 scenes' chains run together (--batch-steps fewer: extrapolated); a naive sampler that renders every proposal
    with pybullet getCameraImage runs --naive-steps steps in the same process and its per-step cost
    is extrapolated to 5,000 steps. Projected cost of the 1,000-scene test set on 2 cores.
 3. Accuracy (--accuracy N scenes per set): 4-block balanced test-like towers (offset sd 0.29) and
@@ -91,16 +91,19 @@ def observe(renderer, towers):
                      for bx, by in towers])
 
 
-def speed(renderer, naive_steps):
+def speed(renderer, naive_steps, batch_steps):
     rng = np.random.default_rng(1)
     towers = [sample_labelled_tower(rng, 4, 0.29, bool(i % 2)) for i in range(64)]
     obs = observe(renderer, towers)
     t = time.perf_counter()
     infer_towers(obs[:1], CAMS, PARAMS, [np.random.default_rng(0)])
     one = time.perf_counter() - t
+    # 64 scenes' chains together; with batch_steps < steps the per-step cost is extrapolated
+    bp = PARAMS if batch_steps == PARAMS.steps else VisionParams(
+        steps=batch_steps, burn_in=batch_steps // 5, thin=max(1, batch_steps // 80), anneal_steps=batch_steps // 10)
     t = time.perf_counter()
-    infer_towers(obs, CAMS, PARAMS, [np.random.default_rng(i) for i in range(64)])
-    batch = (time.perf_counter() - t) / 64
+    infer_towers(obs, CAMS, bp, [np.random.default_rng(i) for i in range(64)])
+    batch = (time.perf_counter() - t) / 64 * PARAMS.steps / batch_steps
     # naive: identical sampler and likelihood, TinyRenderer for every proposal (64 px, 3 views)
     like = PybulletLikelihood(renderer, obs[:1], PARAMS)
     X0, n0 = np.zeros((1, PARAMS.max_blocks, 2)), np.array([4])
@@ -109,7 +112,7 @@ def speed(renderer, naive_steps):
                burn_in=0, thin=1)
     naive_step = (time.perf_counter() - t) / naive_steps
     steps = PARAMS.steps
-    return {"steps": steps, "seconds_one_scene_one_chain": one,
+    return {"steps": steps, "seconds_one_scene_one_chain": one, "batched_steps_run": batch_steps,
             "seconds_per_scene_batched_64": batch,
             "naive_pybullet_steps_run": naive_steps, "naive_seconds_per_step": naive_step,
             "naive_seconds_5000_steps_extrapolated": naive_step * steps,
@@ -148,6 +151,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--towers", type=int, default=200)
     ap.add_argument("--naive-steps", type=int, default=150)
+    ap.add_argument("--batch-steps", type=int, default=PARAMS.steps,
+                    help="steps of the 64-chain batched run (fewer: per-step cost extrapolated)")
     ap.add_argument("--accuracy", type=int, default=0, help="scenes per accuracy set (0: skip)")
     ap.add_argument("--steps", type=int, default=PARAMS.steps, help="MH steps (smoke runs only)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/vision.json"))
@@ -159,7 +164,7 @@ def main():
     with TowerRenderer() as r:
         res["silhouette"] = [silhouette_agreement(r, args.towers, 64), silhouette_agreement(r, args.towers // 4, 128)]
         print(json.dumps(res["silhouette"]), flush=True)
-        res["speed"] = speed(r, args.naive_steps)
+        res["speed"] = speed(r, args.naive_steps, args.batch_steps)
         print(json.dumps(res["speed"]), flush=True)
         if args.accuracy:
             res["accuracy"] = accuracy(r, args.accuracy)

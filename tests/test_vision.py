@@ -210,6 +210,19 @@ def test_recovers_known_towers_and_their_block_counts(renderer):
     assert np.all(rates[:, :2] > 0.01)  # the refining moves do move
 
 
+def test_birth_and_death_find_the_number_of_blocks_from_a_wrong_start(renderer):
+    """The reversible-jump moves themselves infer n: chains started at 2 and at 6 blocks (not at
+    the best-fitting stack) end on the true 5 and 3."""
+    rng = np.random.default_rng(8)
+    towers = [sample_labelled_tower(rng, 5, offset_sd_for(5), True), sample_labelled_tower(rng, 3, offset_sd_for(3), False)]
+    obs = _observe(renderer, towers)
+    like = TowerLikelihood(SilhouetteRenderer(CAMS, 64, 1.0, *pooled_offsets(2)), np.concatenate([obs, obs]),
+                           2.0, FAST.pixel_sd, 6)
+    res = run_chains(like, np.zeros((4, 6, 2)), np.array([2, 2, 6, 6]), 2000, rngs(4, 8), PRIOR, Proposals(),
+                     burn_in=1000, thin=20, anneal_steps=500)
+    assert [posterior_n(res, c) for c in range(4)] == [5, 3, 5, 3]
+
+
 def test_observation_errors_name_the_view():
     good = np.zeros((128, 128, 3), np.uint8)
     with pytest.raises(ObservationError, match="view 1 is missing"):
