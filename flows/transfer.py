@@ -1,0 +1,31 @@
+"""Experiment 4, transfer: Table 3 on 3-, 4- and 5-block towers. The IPE infers the number of blocks
+and scales its force with it; the CNNs are those the data sweep trained on four-block towers.
+
+Usage:
+    python flows/transfer.py                        # laptop profile, ./data
+    python flows/transfer.py profile=paper ray.address=auto data_root=/shared/physcene
+    python flows/transfer.py --help
+
+Run flows/data_sweep.py first for the CNN rows (missing ones are reported as not run, with the reason).
+Writes DATA_ROOT/reports/transfer/<config digest>/ (table3.md, table3.csv, table3_bars.png).
+"""
+import sys
+
+from conf.cli import parse_cli
+from tasks.experiments34 import run_transfer
+from tasks.runtime import init_ray
+from tasks.tracking import flow_run, ui_command
+
+
+def main(argv=None):
+    cfg = parse_cli(argv, __doc__)
+    init_ray(cfg.ray)
+    with flow_run(cfg, "transfer") as run:
+        out = run_transfer(cfg, run)
+    print(out["files"]["md"].read_text())
+    print(f"artifacts: {out['folder']}\nMLflow run {run.run_id}; UI: {ui_command(cfg)}")
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

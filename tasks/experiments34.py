@@ -1,0 +1,181 @@
+"""Experiments 3 (boundary cases) and 4 (transfer to 3 and 5 blocks): the IPE at the chosen setting, the
+CNNs that flows/data_sweep.py trained on four-block towers, and humans where a response file exists."""
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from conf import Config
+from tasks import store
+from tasks.ipe_eval import accuracy, human_accuracy, ipe_predictions, truth
+from tasks.responses import human_fall_proportions
+from tasks.tables import published_results, rows_csv
+from tasks.tracking import FlowRun
+
+BOUNDARY_SETS = ("boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4")
+TRANSFER_SETS = ("transfer3", "test", "transfer5")  # the columns 3, 4, 5 of Table 3
+NETWORK_NAMES = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "AlexNet (P)"}
+
+
+def cnn_predictions(cfg: Config) -> tuple[pa.Table | None, dict[str, str]]:
+    """The predictions of every CNN the data sweep trained with this config (None if none has), and
+    why the others are missing."""
+    from tasks.cnn import plan, train_spec, trial_digest, trial_paths
+    trials, not_run = plan(cfg)
+    parts, missing = [], dict(not_run)
+    for t in trials:
+        path = trial_paths(cfg, t, trial_digest(cfg, t, train_spec(cfg, t)))[1]
+        if path.exists():
+            parts.append(pq.read_table(path))
+        else:
+            missing[t.key] = "not trained yet: run flows/data_sweep.py with this config"
+    return (pa.concat_tables(parts) if parts else None), missing
+
+
+def _cnn_rows(table: pa.Table, sets, label_sizes) -> list[dict]:
+    """Mean accuracy over each network's subsets, per evaluation set, for the sizes in label_sizes."""
+    d = table.select(["dataset", "network", "train_size", "subset", "stable", "pred_fall"]).to_pydict()
+    cols = {k: np.array(v) for k, v in d.items()}
+    rows = []
+    for net in dict.fromkeys(d["network"]):
+        trained = sorted({s for n, s in zip(d["network"], d["train_size"]) if n == net})
+        for size in [s for s in label_sizes(trained)]:
+            row = {"model": f"{NETWORK_NAMES.get(net, net)} ({size:,})", "kind": "cnn"}
+            for name in sets:
+                accs = []
+                for sub in sorted(set(cols["subset"][(cols["network"] == net) & (cols["train_size"] == size)])):
+                    m = (cols["network"] == net) & (cols["train_size"] == size) & (cols["subset"] == sub) & \
+                        (cols["dataset"] == name)
+                    if m.any():
+                        accs.append(accuracy(cols["pred_fall"][m], cols["stable"][m])["acc_all"])
+                row[name] = float(np.mean(accs)) if accs else float("nan")
+            rows.append(row)
+    return rows
+
+
+def _sizes_shown(trained: list[int]) -> list[int]:
+    """The largest training size, and 1,000 when trained (the paper's two rows)."""
+    return sorted({max(trained), *([1000] if 1000 in trained else [])}, reverse=True)
+
+
+def _ipe_and_human_rows(cfg: Config, sets, progress: bool) -> tuple[list[dict], pa.Table]:
+    preds = [ipe_predictions(cfg, name, "ipe", progress) for name in sets]
+    table = pa.concat_tables(preds)
+    stable = truth(cfg, sets)
+    label = f"IPE ({cfg.grid.chosen_sigma:g}, {cfg.grid.chosen_phi:g}"
+    label += ", x n/4)" if cfg.physics.force_per_block else ")"
+    row = {"model": label, "kind": "ipe"}
+    for name, p in zip(sets, preds):
+        d = p.to_pydict()
+        row[name] = accuracy(d["pred_fall"], [stable[s] for s in d["scene_id"]])["acc_all"]
+    rows = [row]
+    human, _ = human_fall_proportions(cfg)
+    if human is not None:
+        h = {"model": "Human", "kind": "human"}
+        for name, p in zip(sets, preds):
+            acc = human_accuracy(human, stable, p.column("scene_id").to_pylist())
+            h[name] = acc["acc_all"] if acc else float("nan")
+        rows.append(h)
+    return rows, table
+
+
+def _markdown(title: str, rows: list[dict], sets, headers, published: dict[str, list] | None, notes) -> str:
+    out = [f"## {title}", "", "| model | " + " | ".join(headers) + " |", "|---" * (len(headers) + 1) + "|"]
+    for r in rows:
+        cells = ["" if math.isnan(r[s]) else f"{r[s]:.1f}" for s in sets]
+        out.append(f"| {r['model']} | " + " | ".join(cells) + " |")
+    if published:
+        out += ["", "Published (the paper):", "", "| model | " + " | ".join(headers) + " |",
+                "|---" * (len(headers) + 1) + "|"]
+        out += [f"| {k} | " + " | ".join(f"{v:.1f}" for v in vals) + " |" for k, vals in published.items()]
+    out += [""] + [f"- {n}" for n in notes]
+    return "\n".join(out) + "\n"
+
+
+def bar_figure(rows: list[dict], sets, labels, title: str) -> bytes:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(sets), 3.4))
+    width = 0.8 / max(len(rows), 1)
+    for i, r in enumerate(rows):
+        ax.bar(np.arange(len(sets)) + (i - (len(rows) - 1) / 2) * width, [r[s] for s in sets], width, label=r["model"])
+    ax.set_xticks(range(len(sets)), labels, fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("accuracy (%)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=6, loc="lower left")
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _log(run: FlowRun, rows, sets, files):
+    for r in rows:
+        run.child(r["model"], {"model": r["model"], "kind": r["kind"]},
+                  {f"acc_{s}": r[s] for s in sets if not math.isnan(r[s])})
+    for f in files.values():
+        run.log_artifact(f, "report")
+
+
+def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
+    """Experiment 3: accuracy per visual-instability group (all stable), and the CNNs on unstable
+    towers that look stable."""
+    rows, ipe_table = _ipe_and_human_rows(cfg, BOUNDARY_SETS, progress)
+    cnn, missing = cnn_predictions(cfg)
+    unstable_rows = []
+    if cnn is not None:
+        rows += _cnn_rows(cnn, BOUNDARY_SETS, _sizes_shown)
+        unstable_rows = [r for r in _cnn_rows(cnn, ("boundary_unstable",), _sizes_shown)
+                         if not math.isnan(r["boundary_unstable"])]
+    folder = Path(cfg.data_root) / "reports" / "boundary" / cfg.digest()
+    labels = [f"VI {s[-1]}" for s in BOUNDARY_SETS]
+    notes = [f"{cfg.stimuli.n_boundary} stable towers per group, restricted camera; accuracy = % judged stable.",
+             "Paper (text): CNN accuracy barely changes across groups (LeNet 93% at VI 4); IPE and humans "
+             "judge VI-4 piles as falling, and do better at lower instability."]
+    notes += [f"not run: {k}: {v}" for k, v in missing.items()]
+    md = _markdown("Experiment 3: boundary cases (accuracy %, stable towers)", rows, BOUNDARY_SETS, labels, None, notes)
+    if unstable_rows:
+        md += _markdown("CNNs on unstable towers that look stable (accuracy %)", unstable_rows,
+                        ("boundary_unstable",), ["barely unstable"], None,
+                        ["Paper (text): AlexNet, both kinds, >= 93% on such towers."])
+    files = {"md": store.write_text(md, folder / "boundary.md"),
+             "csv": store.write_text(rows_csv(rows + unstable_rows), folder / "boundary.csv"),
+             "figure": store.write_bytes(bar_figure(rows, BOUNDARY_SETS, labels, "Experiment 3: stable towers by "
+                                                    "visual instability"), folder / "boundary_bars.png"),
+             "ipe_predictions": store.write_parquet(ipe_table, folder / "ipe_predictions.parquet")}
+    _log(run, rows, BOUNDARY_SETS, files)
+    return {"rows": rows, "unstable_rows": unstable_rows, "files": files, "missing": missing, "folder": folder}
+
+
+def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
+    """Experiment 4: Table 3, the 3-, 4- and 5-block test sets."""
+    rows, ipe_table = _ipe_and_human_rows(cfg, TRANSFER_SETS, progress)
+    cnn, missing = cnn_predictions(cfg)
+    if cnn is not None:
+        rows += _cnn_rows(cnn, TRANSFER_SETS, _sizes_shown)
+    for r in rows:
+        vals = [r[s] for s in TRANSFER_SETS]
+        r["avg"] = float(np.mean(vals)) if not any(math.isnan(v) for v in vals) else float("nan")
+    pub = published_results()["table3_transfer"]["rows"]
+    folder = Path(cfg.data_root) / "reports" / "transfer" / cfg.digest()
+    notes = [f"{cfg.stimuli.n_transfer} towers per 3- and 5-block set, {cfg.stimuli.n_test} in the 4-block test set; "
+             "CNNs trained on four-block towers only.",
+             "The IPE infers the number of blocks (2 to 6) and its force is phi x force_scale x n/4 "
+             "(physics.force_per_block).", "Nothing here was fitted: only the force scale was, on Table 1."]
+    notes += [f"not run: {k}: {v}" for k, v in missing.items()]
+    cols = (*TRANSFER_SETS, "avg")
+    md = _markdown("Experiment 4: transfer (Table 3, accuracy %)", rows, cols, ["3", "4", "5", "avg"], pub, notes)
+    files = {"md": store.write_text(md, folder / "table3.md"), "csv": store.write_text(rows_csv(rows), folder / "table3.csv"),
+             "figure": store.write_bytes(bar_figure(rows, TRANSFER_SETS, ["3 blocks", "4 blocks", "5 blocks"],
+                                                    "Experiment 4: transfer"), folder / "table3_bars.png"),
+             "ipe_predictions": store.write_parquet(ipe_table, folder / "ipe_predictions.parquet")}
+    _log(run, rows, cols, files)
+    return {"rows": rows, "files": files, "missing": missing, "folder": folder}
