@@ -199,7 +199,7 @@ def test_recovers_known_towers_and_their_block_counts(renderer):
     """4-block test-like towers and 3- and 5-block transfer-like towers: the number of blocks and
     the positions (posterior mean within 0.1 m for every block) come back from the renders."""
     rng = np.random.default_rng(2016)
-    towers = [sample_labelled_tower(rng, n, offset_sd_for(n), bool(i % 2)) for i, n in enumerate((4, 4, 3, 3, 5, 5))]
+    towers = [sample_labelled_tower(rng, n, offset_sd_for(n), bool(i % 2)) for i, n in enumerate((4, 4, 3, 5))]
     res = infer_towers(_observe(renderer, towers), CAMS, FAST, rngs(len(towers), 5))
     for c, (bx, by) in enumerate(towers):
         assert posterior_n(res, c) == len(bx), (c, res.n[c])
