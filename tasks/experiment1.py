@@ -94,6 +94,7 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     for f in files.values():
         run.log_artifact(f, "report")
     return {"grids": grids, "files": files, "results_digest": results_digest, "timings": timings,
+            "predictions": predictions, "stable": stable,
             "human": str(human_path) if human is not None else None, "folder": folder}
 
 

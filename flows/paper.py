@@ -1,0 +1,38 @@
+"""The whole paper: Experiments 1 to 4 in order, reusing whatever already exists, and one report that
+puts every reproduced table and figure beside the published numbers.
+
+Usage:
+    python flows/paper.py                                   # laptop profile, ./data
+    python flows/paper.py profile=paper ray.address=auto data_root=/shared/physcene
+    python flows/paper.py cnn.pretrained_weights=/models/alexnet.pth human.responses=human.csv
+    python flows/paper.py --help
+
+Writes DATA_ROOT/reports/paper/<config digest>/report.md and report.html (self-contained, figures
+embedded), also artifacts of the MLflow parent run (experiment 'paper').
+"""
+import sys
+import time
+
+from conf.cli import parse_cli
+from tasks import cnn
+from tasks.paper import run_paper
+from tasks.runtime import init_ray
+from tasks.tracking import flow_run, ui_command
+
+
+def main(argv=None):
+    cfg = parse_cli(argv, __doc__)
+    cnn.plan(cfg)  # every config error before any compute
+    init_ray(cfg.ray)
+    t0 = time.perf_counter()
+    with flow_run(cfg, "paper") as run:
+        out = run_paper(cfg, run)
+    print(f"report: {out['files']['report_html']}\n        {out['files']['report_md']}")
+    print(f"MLflow run {run.run_id}; UI: {ui_command(cfg)}")
+    print("stage times: " + ", ".join(f"{k} {v:.0f}" for k, v in out["timings"].items()))
+    print(f"done in {time.perf_counter() - t0:.0f} s")
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

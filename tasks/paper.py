@@ -1,0 +1,77 @@
+"""flows/paper.py's work: Experiments 1 to 4 in order under one MLflow parent run, then one report."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from conf import Config
+from tasks import cnn, store
+from tasks.experiment1 import run_experiment1
+from tasks.experiments34 import cnn_predictions, run_boundary, run_transfer
+from tasks.paper_report import human_scatter, limits, table2_rows, write_paper_report
+from tasks.responses import human_fall_proportions
+from tasks.stimuli import ensure_datasets
+from tasks.tables import published_results
+from tasks.tracking import FlowRun
+
+
+def calibration_text(cfg: Config) -> str:
+    path = Path(cfg.data_root) / "calibration" / "force_scale.json"
+    text = (f"Only the force scale was fitted, and only to Table 1 (least squares on its 25 accuracy cells): "
+            f"physics.force_scale = {cfg.physics.force_scale:g} N per unit of phi (the literal reading is 1; the "
+            f"literal grids are shown beside the calibrated ones in Experiment 1). Tables 2 and 3 and every "
+            f"other figure are out-of-sample. ")
+    if path.exists():
+        fit = store.read_json(path)
+        same = abs(fit["force_scale"] - cfg.physics.force_scale) < 1e-9
+        text += (f"The fit in {path} ({fit['n_scenes']} scenes, {fit['n_runs']} runs per cell) gave "
+                 f"{fit['force_scale']:.2f} (RMSE {fit['rmse']:.2f} points)"
+                 + ("." if same else f", not the value used here: pass physics.force_scale={fit['force_scale']:.2f}."))
+    else:
+        text += "The value comes from the config (see README, 'Calibration'); rerun flows/calibrate.py to refit."
+    return text
+
+
+def run_paper(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
+    t0, timings = time.perf_counter(), {}
+    exp1 = run_experiment1(cfg, run, progress)
+    timings["experiment1_s"] = time.perf_counter() - t0
+    t = time.perf_counter()
+    ensure_datasets(cfg, ["train", *cnn.EVAL_SETS], progress=progress)
+    sweep = cnn.run_sweep(cfg, run)
+    cnn_files = cnn.write_reports(cfg, sweep, published_results())
+    timings["experiment2_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    exp3 = run_boundary(cfg, run, progress)
+    timings["experiment3_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    exp4 = run_transfer(cfg, run, progress)
+    timings["experiment4_s"] = time.perf_counter() - t
+
+    human, human_path = human_fall_proportions(cfg)
+    cnn_pred, missing = cnn_predictions(cfg)
+    images = {"table1": exp1["files"]["heatmap_png"].read_bytes(), "figure3": cnn_files["figure3"].read_bytes(),
+              "boundary": exp3["files"]["figure"].read_bytes(), "transfer": exp4["files"]["figure"].read_bytes()}
+    sections = [
+        ("exp1", "## Experiment 1: predicting falling blocks\n\n![Table 1 heat-maps](table1)\n\n"
+         + exp1["files"]["table1_md"].read_text().split("\n", 1)[1]
+         + "\n### Table 2: the stable/unstable asymmetry\n\n"
+         + table2_rows(cfg, exp1, human, exp1["stable"], cnn_files["table2_cnn_md"].read_text())),
+        ("exp2", "## Experiment 2: limited training data (Figure 3)\n\n![Figure 3](figure3)\n"),
+        ("exp3", "## Experiment 3 (Figure 5)\n\n![Experiment 3](boundary)\n\n"
+         + exp3["files"]["md"].read_text().replace("## ", "### ")),
+        ("exp4", "## Experiment 4 (Table 3)\n\n![Experiment 4](transfer)\n\n"
+         + exp4["files"]["md"].read_text().replace("## ", "### ")),
+    ]
+    if human is not None:
+        images["figure4"] = human_scatter(cfg, exp1, cnn_pred, human)
+        sections.append(("human", f"## Figure 4: humans against the models\n\nHuman responses: {human_path}\n\n"
+                                  "![Figure 4](figure4)\n"))
+    folder = Path(cfg.data_root) / "reports" / "paper" / cfg.digest()
+    lines = limits(cfg, missing, human_path if human is not None else None, sorted({r["train_size"] for r in sweep["records"]}))
+    files = write_paper_report(cfg, folder, sections, images, calibration_text(cfg), lines)
+    for f in files.values():
+        run.log_artifact(f, "report")
+    timings["total_s"] = time.perf_counter() - t0
+    run.log_metrics(timings)
+    return {"files": files, "timings": timings, "folder": folder, "exp1": exp1, "exp3": exp3, "exp4": exp4}

@@ -1,0 +1,164 @@
+"""The whole paper in one report: every reproduced table and figure beside the published numbers, in
+Markdown and as one self-contained HTML page (figures embedded), with what was calibrated on what
+and what could not be run here, and why."""
+from __future__ import annotations
+
+import base64
+import html
+import re
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from conf import Config
+from tasks import store
+from tasks.ipe_eval import human_accuracy
+from tasks.tables import published_results
+from tasks.tracking import code_version
+
+PAPER_SIZES = (100, 200, 500, 1000, 2000, 5000, 10000, 20000, 200000)
+
+
+def table2_rows(cfg: Config, exp1: dict, human: dict | None, stable: dict, cnn_rows_md: str | None) -> str:
+    """Table 2's IPE and human rows at the chosen setting (ours beside the paper's)."""
+    pub = published_results()["table2_asymmetry"]["rows"]
+    cell = (cfg.grid.chosen_sigma, cfg.grid.chosen_phi)
+    lines = ["| model | stable | unstable | all | paper stable | paper unstable | paper all |", "|---" * 7 + "|"]
+    if human is not None:
+        acc = human_accuracy(human, stable, list(stable))
+        if acc:
+            p = pub["human"]
+            lines.append(f"| Human ({acc['n']} scenes) | {acc['acc_stable']:.1f} | {acc['acc_unstable']:.1f} | "
+                         f"{acc['acc_all']:.1f} | {p[0]} | {p[1]} | {p[2]} |")
+    for (model, force), rows in exp1["grids"].items():
+        r = next((r for r in rows if (r["sigma"], r["phi"]) == cell), None)
+        if r is None or force != "calibrated":
+            continue
+        p = pub["ipe(0.1,40)"]
+        name = "IPE" if model == "ipe" else "IPE, perfect perception"
+        lines.append(f"| {name} ({cell[0]:g}, {cell[1]:g}) | {r['acc_stable']:.1f} | {r['acc_unstable']:.1f} | "
+                     f"{r['acc_all']:.1f} | {p[0]} | {p[1]} | {p[2]} |")
+    out = "\n".join(lines) + "\n"
+    if cnn_rows_md:
+        out += "\nCNN rows (ours beside the paper's; means over the sampled training sets):\n\n" + cnn_rows_md
+    return out
+
+
+def scatter_png(pairs: dict[str, tuple[list, list]]) -> bytes:
+    """Figure 4: human fall proportion (y) against each model's response (x), Pearson r in the corner."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(pairs), figsize=(3.2 * len(pairs), 3.2), squeeze=False)
+    for ax, (title, (x, y)) in zip(axes[0], pairs.items()):
+        ax.scatter(x, y, s=6, alpha=0.6)
+        r = np.corrcoef(x, y)[0, 1] if len(x) > 2 and np.std(x) > 0 and np.std(y) > 0 else float("nan")
+        ax.text(0.95, 0.05, f"r = {r:.2f}", transform=ax.transAxes, ha="right", fontsize=9)
+        ax.set_xlim(-0.05, 1.05)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel(title, fontsize=8)
+        ax.set_ylabel("human P(fall)", fontsize=8)
+    import io
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def human_scatter(cfg: Config, exp1: dict, cnn_pred: pa.Table | None, human: dict) -> bytes:
+    cell = (cfg.grid.chosen_sigma, cfg.grid.chosen_phi)
+    pairs = {}
+    ipe = exp1["predictions"].to_pylist()
+    ipe = [r for r in ipe if r["model"] == "ipe" and r["force_scale"] == cfg.physics.force_scale
+           and (r["sigma"], r["phi"]) == cell and r["scene_id"] in human]
+    if ipe:
+        pairs["IPE (fraction of blocks moved)"] = ([r["moved_fraction"] for r in ipe], [human[r["scene_id"]] for r in ipe])
+    if cnn_pred is not None:
+        d = [r for r in cnn_pred.to_pylist() if r["network"] == "lenet" and r["dataset"] == "test" and r["subset"] == 0
+             and r["scene_id"] in human]
+        sizes = sorted({r["train_size"] for r in d}, reverse=True)
+        for size in sorted(set(sizes[:1]) | ({1000} & set(sizes)), reverse=True):  # the paper's 200K and 1,000
+            rows = [r for r in d if r["train_size"] == size]
+            pairs[f"LeNet {size:,} (P(fall))"] = ([r["p_fall"] for r in rows], [human[r["scene_id"]] for r in rows])
+    return scatter_png(pairs) if pairs else b""
+
+
+def limits(cfg: Config, missing: dict, human_path, cnn_sizes: list[int]) -> list[str]:
+    out = []
+    cut = [s for s in PAPER_SIZES if s not in cnn_sizes]
+    if cut:
+        out.append(f"Training sizes not run by this profile ({cfg.profile}): {', '.join(f'{s:,}' for s in cut)} "
+                   f"(the pool here has {cfg.stimuli.n_train:,} images; the paper profile runs them all).")
+    if cfg.stimuli.n_test < 1000:
+        out.append(f"Test set: {cfg.stimuli.n_test} scenes (paper: 1,000); boundary sets {cfg.stimuli.n_boundary} "
+                   f"(paper: 100); transfer sets {cfg.stimuli.n_transfer} (paper: 200).")
+    for k, v in missing.items():
+        out.append(f"{k}: {v}")
+    if human_path is None:
+        out.append("No human data: no human-response file (human.responses) was found, so no human row, "
+                   "correlation or scatter plot is shown. Collect it with flows/human_experiment.py.")
+    return out
+
+
+def markdown_to_html(md: str, images: dict[str, bytes], title: str) -> str:
+    """Just the Markdown this report uses: headings, paragraphs, bullet lists, pipe tables, bold, images
+    given as ![alt](name) with their bytes embedded as data URIs."""
+    out, lines, i = [], md.splitlines(), 0
+
+    def inline(t: str) -> str:
+        t = html.escape(t)
+        t = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", t)
+        return re.sub(r"`(.+?)`", r"<code>\1</code>", t)
+
+    while i < len(lines):
+        line = lines[i]
+        if line.startswith("|"):
+            rows = []
+            while i < len(lines) and lines[i].startswith("|"):
+                cells = [c.strip() for c in lines[i].strip().strip("|").split("|")]
+                if not all(re.fullmatch(r"-+", c) for c in cells):
+                    rows.append(cells)
+                i += 1
+            out.append("<table>" + "".join(
+                "<tr>" + "".join(f"<{'th' if j == 0 else 'td'}>{inline(c)}</{'th' if j == 0 else 'td'}>"
+                                 for c in r) + "</tr>" for j, r in enumerate(rows)) + "</table>")
+            continue
+        m = re.fullmatch(r"!\[(.*?)\]\((.+?)\)", line.strip())
+        if m and m.group(2) in images and images[m.group(2)]:
+            data = base64.b64encode(images[m.group(2)]).decode()
+            out.append(f'<p><img alt="{html.escape(m.group(1))}" src="data:image/png;base64,{data}"></p>')
+        elif line.startswith("#"):
+            level = len(line) - len(line.lstrip("#"))
+            out.append(f"<h{level}>{inline(line[level:].strip())}</h{level}>")
+        elif line.startswith("- "):
+            items = []
+            while i < len(lines) and lines[i].startswith("- "):
+                items.append(f"<li>{inline(lines[i][2:])}</li>")
+                i += 1
+            out.append("<ul>" + "".join(items) + "</ul>")
+            continue
+        elif line.strip():
+            out.append(f"<p>{inline(line)}</p>")
+        i += 1
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
+             "table{border-collapse:collapse;margin:1em 0;font-size:13px}td,th{border:1px solid #bbb;"
+             "padding:3px 7px;text-align:right}tr:first-child th,tr:first-child td{background:#eee;font-weight:bold}"
+             "img{max-width:100%}code{background:#f3f3f3;padding:0 3px}")
+    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{style}</style></head><body>\n" + "\n".join(out) + "\n</body></html>\n")
+
+
+def write_paper_report(cfg: Config, folder: Path, sections: list[tuple[str, str]], images: dict[str, bytes],
+                       calibration: str, limits_lines: list[str]) -> dict[str, Path]:
+    cv = code_version()
+    head = [f"# Zhang et al. (CogSci 2016), reproduced ({cfg.profile} profile)", "",
+            f"Code {cv['git_commit'][:12]} (uncommitted changes: {cv['git_dirty']}), config digest "
+            f"`{cfg.digest()}`, data root `{cfg.data_root}`. Published numbers: zhang2016_results.json.", "",
+            "## What was calibrated, on what", "", calibration, "",
+            "## What could not be run here, and why", ""] + [f"- {l}" for l in limits_lines] + [""]
+    md = "\n".join(head) + "\n" + "\n".join(f"{body}\n" for _, body in sections)
+    title = f"Zhang et al. 2016 reproduced ({cfg.profile})"
+    return {"report_md": store.write_text(md, folder / "report.md"),
+            "report_html": store.write_text(markdown_to_html(md, images, title), folder / "report.html")}
