@@ -311,6 +311,9 @@ def _validate(cfg: Config) -> Config:
         raise ConfigError(f"vision.min_blocks ({v.min_blocks}) must be <= vision.max_blocks ({v.max_blocks})")
     if v.burn_in >= v.steps:
         raise ConfigError(f"vision.burn_in ({v.burn_in}) must be < vision.steps ({v.steps})")
+    if v.anneal_steps > v.burn_in:
+        raise ConfigError(f"vision.anneal_steps ({v.anneal_steps}) must be <= vision.burn_in ({v.burn_in}): "
+                          "the tempered steps are not posterior samples")
     if cfg.physics.force_duration > cfg.physics.duration:
         raise ConfigError("physics.force_duration must be <= physics.duration")
     if cfg.stimuli.n_test % 2 or cfg.stimuli.n_transfer % 2:

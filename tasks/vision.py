@@ -1,7 +1,7 @@
 """The IPE's Bayesian vision on Ray: chains of a chunk of scenes run together, posterior to Parquet.
 
 The vision runs once per scene and every (sigma, phi) cell of the physics sweep reuses it:
-`run_vision` writes (or finds) data_root/vision/<dataset>/<digest>/{samples,scenes}.parquet, and
+`run_vision` writes (or finds) data_root/vision/<dataset>/<digest>/chunk-<a>-<b>.{samples,scenes}.parquet, and
 `physics_scenes` turns the samples into the sweep's input (20 candidate towers per scene).
 
 samples.parquet: scene_id, sample_index, n_blocks, block_x, block_y, log_likelihood (kept samples,
@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import ray
+from tqdm import tqdm
 
 from conf import Config, ConfigError
 from ipe.camera import fixed_views
@@ -30,9 +31,10 @@ from ipe.seeding import rng_for
 from ipe.vision import ObservationError, VisionParams, infer_towers, observation_from_rgb
 from tasks import store
 from tasks.runtime import init_ray
+from tasks import stimuli
+from tasks.stimuli import VIEW_COLUMNS, camera_distribution, dataset_fingerprint
 
 SEED_TAG = "ipe_vision"
-VIEW_COLUMNS = ("view0_png", "view1_png", "view2_png")  # the stimulus contract (tasks/stimuli.py)
 SAMPLES_SCHEMA = pa.schema([
     ("scene_id", pa.string()), ("sample_index", pa.int32()), ("n_blocks", pa.int32()),
     ("block_x", pa.list_(pa.float64())), ("block_y", pa.list_(pa.float64())), ("log_likelihood", pa.float64()),
@@ -62,7 +64,6 @@ def _pool(cfg: Config) -> int:
 
 def vision_cameras(cfg: Config):
     """The same three fixed views the stimulus pipeline renders (its camera distribution's mean)."""
-    from tasks.stimuli import camera_distribution
     return fixed_views(cfg.render.view_step_deg, camera_distribution(cfg))
 
 
@@ -135,36 +136,50 @@ def infer_chunk(scenes: list[dict], params: VisionParams, cams, seed: int, block
 _infer_chunk_task = ray.remote(max_retries=3, num_returns=2)(infer_chunk)
 
 
-def infer_scenes(cfg: Config, scenes: list[dict]) -> tuple[pa.Table, pa.Table]:
-    """Fan the scenes out over Ray tasks of cfg.vision.scenes_per_task scenes; (samples, scenes)."""
-    params, cams = vision_params(cfg), vision_cameras(cfg)
-    per_task = cfg.vision.scenes_per_task
-    init_ray(cfg.ray)
-    refs = [_infer_chunk_task.remote(scenes[a:a + per_task], params, cams, cfg.seed, cfg.world.block_size)
-            for a in range(0, len(scenes), per_task)]
-    samples, rows = zip(*[(ray.get(s), ray.get(r)) for s, r in refs])
-    return pa.concat_tables(samples), pa.concat_tables(rows)
-
-
 def vision_dir(cfg: Config, name: str) -> Path:
-    from tasks.stimuli import dataset_fingerprint
     digest = cfg.digest("vision", "render", "world")
     return Path(cfg.data_root) / "vision" / name / f"{dataset_fingerprint(cfg, name)}-{digest}-s{cfg.seed}"
 
 
-def run_vision(cfg: Config, name: str = "test") -> tuple[pa.Table, pa.Table]:
-    """The posterior of every scene of a stimulus dataset, computed once and then read back."""
-    from tasks import stimuli
+def _chunk_paths(folder: Path, a: int, b: int) -> tuple[Path, Path]:
+    return folder / f"chunk-{a:07d}-{b:07d}.samples.parquet", folder / f"chunk-{a:07d}-{b:07d}.scenes.parquet"
+
+
+def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[pa.Table, pa.Table]:
+    """The posterior of every scene of a stimulus dataset: (samples, scenes), computed once.
+
+    Chunks of vision.scenes_per_task scenes run as Ray tasks; the driver writes each chunk's pair of
+    files as it returns (samples first, then scenes: an existing scenes file marks a whole chunk), so
+    a killed run keeps its finished chunks and a rerun only infers the rest."""
     folder = vision_dir(cfg, name)
-    paths = folder / "samples.parquet", folder / "scenes.parquet"
-    if all(p.exists() for p in paths):  # atomic writes: an existing file is complete
-        return pq.read_table(paths[0]), pq.read_table(paths[1])
+    store.remove_temporaries(folder)
     stimuli.ensure_dataset(cfg, name, progress=False)
-    scenes = stimuli.read_dataset(cfg, name, columns=["scene_id", *VIEW_COLUMNS]).to_pylist()
-    samples, rows = infer_scenes(cfg, scenes)
-    store.write_parquet(samples, paths[0])
-    store.write_parquet(rows, paths[1])  # written last: its presence marks the pair complete
-    return samples, rows
+    ids = stimuli.read_dataset(cfg, name, columns=["scene_id"]).column(0).to_pylist()
+    per_task = cfg.vision.scenes_per_task
+    ranges = [(a, min(a + per_task, len(ids))) for a in range(0, len(ids), per_task)]
+    missing = [(a, b) for a, b in ranges if not _chunk_paths(folder, a, b)[1].exists()]
+    if missing:
+        params, cams = vision_params(cfg), vision_cameras(cfg)
+        init_ray(cfg.ray)
+        table = stimuli.read_dataset(cfg, name, columns=["scene_id", *VIEW_COLUMNS])
+        refs = {}
+        for a, b in missing:
+            s_ref, r_ref = _infer_chunk_task.remote(table.slice(a, b - a).to_pylist(), params, cams, cfg.seed,
+                                                    cfg.world.block_size)
+            refs[r_ref] = (s_ref, a, b)
+        with tqdm(total=sum(b - a for a, b in missing), desc=f"vision {name}", unit="scene",
+                  disable=not progress) as bar:
+            todo = list(refs)
+            while todo:
+                done, todo = ray.wait(todo, num_returns=1)
+                s_ref, a, b = refs[done[0]]
+                samples_path, scenes_path = _chunk_paths(folder, a, b)
+                store.write_parquet(ray.get(s_ref), samples_path)
+                store.write_parquet(ray.get(done[0]), scenes_path)
+                bar.update(b - a)
+    parts = [_chunk_paths(folder, a, b) for a, b in ranges]
+    return (pa.concat_tables([pq.read_table(p[0], schema=SAMPLES_SCHEMA) for p in parts]),
+            pa.concat_tables([pq.read_table(p[1], schema=SCENES_SCHEMA) for p in parts]))
 
 
 def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, list]]:
@@ -182,12 +197,3 @@ def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, 
         out.append((sid, [towers[i] for i in pick]))
     return out
 
-
-def ipe_sweep(cfg: Config, name: str = "test", **sweep_kwargs):
-    """The full IPE on a dataset: the vision's posterior (computed once, reused) feeding the physics
-    sweep as model "ipe". Returns (sweep table, {scene_id: error}) - scenes whose input could not be
-    read are left out of the sweep and reported, not fatal."""
-    from tasks.physics import sweep
-    samples, rows = run_vision(cfg, name)
-    errors = {r["scene_id"]: r["error"] for r in rows.to_pylist() if r["status"] != "ok"}
-    return sweep(cfg, physics_scenes(samples, cfg.physics.n_runs), model="ipe", **sweep_kwargs), errors
