@@ -11,7 +11,9 @@ def readme_commands():
 
 def test_ci_runs_the_readme_test_command():
     test_cmd = next(c for c in readme_commands() if "pytest" in c)
-    assert test_cmd.strip() in (ROOT / ".ci" / "run").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert test_cmd.strip() in ci
+    assert "apt-get install -y -qq chromium" in ci and "sudo apt-get install -y chromium" in (ROOT / "README.md").read_text()
 
 
 def test_every_flow_the_readme_names_exists():
