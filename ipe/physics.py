@@ -9,7 +9,8 @@ fall if the top block's height changed by more than 0.2 m at the end.
 
 Speed (benchmarks/bench_physics.py): maximal coordinates, one pybullet client per process holding the
 ground and the cube's collision shape, bodies removed and recreated per run (not resetSimulation), and
-an early stop once the outcome is settled: after the force period, every block at rest; or, at any
+an early stop once the outcome is settled: after the force period (or under a force too weak to slide
+the bottom block, see PhysicsParams.holding_force), every block at rest; or, at any
 time, the top block clearly fallen and every block either moved or at rest (then neither the fall nor
 the graded response changes; benchmarks/bench_physics.py measures the agreement with full runs). Solver settings are Bullet's
 defaults: fewer iterations change outcomes.
@@ -76,6 +77,13 @@ class PhysicsParams:
     @property
     def n_force_steps(self) -> int:
         return int(round(self.force_duration / self.dt))
+
+    def holding_force(self) -> float:
+        """A force below this cannot slide a resting bottom block, even with nothing on it: half its
+        static friction limit (mu m g). The force acts at the bottom face, so it has no tipping moment:
+        once such a tower is at rest, the rest of the force period changes nothing (the literal
+        reading's 35-50 N is far below: 0.5 x 0.2 x 500 kg x 9.81 = 490 N)."""
+        return 0.5 * self.friction * self.density * self.block_size ** 3 * self.gravity
 
     def force_newtons(self, phi: float, n_blocks: int) -> float:
         """phi * force_scale N; for Experiment 4 (force_per_block) times n_blocks / 4 of the run's tower."""
@@ -195,7 +203,7 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
         fallen, all_moved, unmoved_at_rest, all_at_rest = _state(c, bodies, start, top_z0, params)
         if fallen and all_moved:
             break  # decided whatever the force still does: blocks do not climb back
-        pushed = done < n_force and force > 0
+        pushed = done < n_force and force > params.holding_force()
         quiet = (fallen and unmoved_at_rest) or (all_at_rest and not pushed)
         rest_checks = rest_checks + 1 if quiet else 0
         if rest_checks >= REST_CHECKS:
