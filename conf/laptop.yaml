@@ -17,7 +17,7 @@ cnn:                  # Experiment 2 at laptop scale: 10 trainings (+ pretrained
   subsets: 2
   alexnet_size: 96
   batch_size: 32
-  epochs: 6
-  min_steps: 100
+  epochs: 5
+  min_steps: 80
   warmup_steps: 50
   checkpoint_steps: 100

@@ -12,6 +12,16 @@ Makes the stimuli it needs (train, test, boundary, transfer sets) if missing. A 
 the same config resumes: finished trainings are reused, unfinished ones restart from their last epoch's
 checkpoint. Writes DATA_ROOT/cnn/reports/ (predictions.parquet, table2_cnn.*, table3_cnn.*, figure3.png,
 summary.json); the MLflow parent run has one child per training (and per network not run, with why).
+
+Training, as the paper states: SGD, lr 0.01 (LeNet, fine-tuning) and 0.2 (AlexNet from scratch). Our choices,
+all in cnn.* and logged as params: momentum 0.9, weight decay 5e-4, cross-entropy on two outputs; a
+linear lr warmup (cnn.warmup_steps) and gradient-norm clipping (cnn.clip_norm, the clipped fraction of
+steps is logged per epoch) so that lr 0.2 does not diverge (a NaN loss stops the training with an error,
+never silently); inputs resized from the 256 px stimuli to cnn.lenet_size / cnn.alexnet_size, ImageNet
+normalisation; random left-right mirroring (stability is mirror-invariant); cnn.epochs passes, or more for
+small sets so that each model gets at least cnn.min_steps SGD steps; no early stopping (no validation
+split is taken from the training set). Pretrained AlexNet loads a local torchvision-format state dict
+(cnn.pretrained_weights); without it its rows say "not run" and why.
 """
 import json
 import sys

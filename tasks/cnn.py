@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import shutil
 import tempfile
 import threading
@@ -31,12 +32,13 @@ import torch
 from cnn.data import TrainStream, make_source, shard_sizes, subset_indices
 from cnn.evaluate import accuracy, predict
 from cnn.networks import AlexNet, load_pretrained, read_weights
-from cnn.train import TrainSpec, epochs_for, new_model, new_optimizer, restore, state, train_epoch
+from cnn.train import TrainSpec, epochs_for, new_model, new_optimizer, restore, state, train_epoch, unwrap
 from conf import Config, ConfigError
 from tasks import store
 from tasks.stimuli import dataset_files, dataset_fingerprint
 
-EVAL_SETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "transfer3", "transfer5")
+EVAL_SETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "boundary_unstable",
+             "transfer3", "transfer5")
 PRED_SCHEMA = pa.schema([("scene_id", pa.string()), ("dataset", pa.string()), ("model", pa.string()),
                          ("network", pa.string()), ("train_size", pa.int64()), ("subset", pa.int32()),
                          ("stable", pa.bool_()), ("p_fall", pa.float64()), ("pred_fall", pa.bool_())])
@@ -122,12 +124,18 @@ def concurrency(cfg: Config, gpu: bool) -> int:
     return max(1, int(res.get("CPU", 1)) // (cfg.cnn.num_workers * cfg.cnn.cpus_per_worker))
 
 
-def trial_digest(cfg: Config, t: Trial, spec: TrainSpec) -> str:
-    """What a training's result depends on: its spec, the pool and the evaluation sets."""
+def train_digest(cfg: Config, t: Trial, spec: TrainSpec) -> str:
+    """What the trained weights depend on: the spec, the pool, the weights file. Names the Ray Train run, so
+    an interrupted training resumes even if the evaluation sets changed meanwhile."""
     recipe = {"spec": spec.as_params(), "trial": [t.network, t.size, t.subset],
-              "pool": dataset_fingerprint(cfg, "train"),
-              "eval": {n: dataset_fingerprint(cfg, n) for n in EVAL_SETS}, "cache_mb": cfg.cnn.cache_mb,
+              "pool": dataset_fingerprint(cfg, "train"), "cache_mb": cfg.cnn.cache_mb,
               "weights": cfg.cnn.pretrained_weights if t.network == "alexnet_pretrained" else ""}
+    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def trial_digest(cfg: Config, t: Trial, spec: TrainSpec) -> str:
+    """What a training's record depends on: its weights and the evaluation sets."""
+    recipe = {"train": train_digest(cfg, t, spec), "eval": {n: dataset_fingerprint(cfg, n) for n in EVAL_SETS}}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -175,7 +183,8 @@ def train_loop(config: dict):
             if rank == 0:
                 torch.save(state(model, opt, epoch, step, history), Path(d) / "state.pt")
                 if epoch == spec.epochs - 1:
-                    evaluate_into(model, config["eval_files"], spec.image_size, device, Path(d))
+                    # the bare module: a DDP wrapper would wait for the other ranks' buffer broadcast
+                    evaluate_into(unwrap(model), config["eval_files"], spec.image_size, device, Path(d))
                 checkpoint = ray.train.Checkpoint.from_directory(d)
             ray.train.report({**history[-1], "finished": epoch == spec.epochs - 1}, checkpoint=checkpoint)
 
@@ -197,12 +206,18 @@ def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -
     digest = trial_digest(cfg, t, spec)
     pool = dataset_files(cfg, "train")
     indices = subset_indices(sum(shard_sizes(pool)), t.size, cfg.seed, t.subset)
-    config = {"spec": spec.as_params(), "train_files": [str(p) for p in pool], "indices": indices.tolist(),
-              "eval_files": {n: [str(p) for p in dataset_files(cfg, n)] for n in EVAL_SETS},
+    # absolute paths: Ray Train runs the workers in their own trial directory
+    config = {"spec": spec.as_params(), "train_files": [str(p.resolve()) for p in pool], "indices": indices.tolist(),
+              "eval_files": {n: [str(p.resolve()) for p in dataset_files(cfg, n)] for n in EVAL_SETS},
               "cache_mb": cfg.cnn.cache_mb, "threads": cfg.cnn.cpus_per_worker, "use_gpu": gpu,
               "weights": str(Path(cfg.cnn.pretrained_weights).resolve()) if cfg.cnn.pretrained_weights else "",
               "stop_after": stop_after, "checkpoint_steps": cfg.cnn.checkpoint_steps}
-    name = f"{t.key}-{digest}"
+    name = f"{t.key}-{train_digest(cfg, t, spec)}"
+    # Two per-training helpers a local sweep has no use for, each an extra Python process costing seconds of
+    # CPU per training on a small machine: the cloud-preemption watcher and the Prometheus metrics
+    # callbacks. Set in the driver (Ray Train propagates the first to its controller); a user's value wins.
+    for var in ("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", "RAY_TRAIN_METRICS_ENABLED"):
+        os.environ.setdefault(var, "0")
     trainer = ray.train.torch.TorchTrainer(
         train_loop, train_loop_config=config,
         scaling_config=ray.train.ScalingConfig(num_workers=cfg.cnn.num_workers, use_gpu=gpu,
@@ -290,7 +305,14 @@ def run_sweep(cfg: Config, run=None, progress=print, stop_after: int | None = No
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
                 t = pending.pop(fut)
-                rec = fut.result()  # a failed training stops the sweep here; its checkpoints stay for a rerun
+                try:
+                    rec = fut.result()
+                except BaseException:
+                    # a failed training stops the sweep: queued ones are dropped, running ones finish;
+                    # every checkpoint stays, so a rerun resumes
+                    for f in pending:
+                        f.cancel()
+                    raise
                 if rec["predictions"] is None:
                     continue  # stopped early on purpose (stop_after): nothing to record yet
                 with lock:

@@ -129,7 +129,8 @@ def test_ray_train_resumes_from_its_checkpoint(data_root):
     first = tcnn.fit_trial(cfg, t, gpu=False, stop_after=0)
     assert first["predictions"] is None and [h["epoch"] for h in first["history"]] == [0]
     rec = tcnn.fit_trial(cfg, t, gpu=False)
-    assert [h["epoch"] for h in rec["history"]] == [0, 1, 2] and rec["predictions"].num_rows == 200 + 16 + 12
+    assert [h["epoch"] for h in rec["history"]] == [0, 1, 2]
+    assert rec["predictions"].num_rows == 200 + 5 * 4 + 2 * 6  # test, 5 boundary sets, 2 transfer sets
     spec = tcnn.train_spec(cfg, t)
     torch.set_num_threads(1)  # the worker's thread count: same arithmetic, same bits
     plain, _ = fit(spec, TrainStream(make_source(dataset_files(cfg, "train"), subset_indices(1000, 200, cfg.seed, 0)),
@@ -140,9 +141,10 @@ def test_ray_train_resumes_from_its_checkpoint(data_root):
 
 # ------------------------------------------------------------------ the sweep flow
 
-def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path):
+def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypatch):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    args = [f"data_root={data_root}", *STIMULI, *SWEEP, f"tracking.uri={uri}"]
+    monkeypatch.chdir(data_root.parent)  # a relative data_root, as flows are usually called
+    args = [f"data_root={data_root.name}", *STIMULI, *SWEEP, f"tracking.uri={uri}"]
     sweep, paths = data_sweep.main(args)
     client = MlflowClient(uri)
     exp = client.get_experiment_by_name("data_sweep")
@@ -162,7 +164,7 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path):
     assert "cnn.pretrained_weights" in children["alexnet_pretrained-not-run"].data.tags["reason"]
     preds = pq.read_table(paths["predictions"]).to_pandas()
     assert set(preds.columns) >= {"scene_id", "model", "train_size", "subset", "p_fall", "pred_fall"}
-    assert len(preds) == 200 + 4 * 4 + 2 * 6 and preds["p_fall"].between(0, 1).all()
+    assert len(preds) == 200 + 5 * 4 + 2 * 6 and preds["p_fall"].between(0, 1).all()
     assert (preds["pred_fall"] == (preds["p_fall"] > 0.5)).all()
     test = preds[preds.dataset == "test"]
     assert 100 * ((test.pred_fall != test.stable).mean()) == pytest.approx(lenet.data.metrics["test_acc_all"])
