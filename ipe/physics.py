@@ -182,7 +182,7 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
     """One simulation from `start` (n, 3). Returns (fell, moved_fraction)."""
     c = world.client
     bodies = world.place(start, params)
-    bottom, top = bodies[0], bodies[-1]
+    bottom = bodies[0]
     n_steps, n_force = params.n_steps, params.n_force_steps
     top_z0, half = start[-1, 2], params.block_size / 2
 

@@ -40,7 +40,7 @@ def observation_from_rgb(views: list, resolution: int, names=None, expected_size
     A view of side k * resolution is masked at its own size and averaged over k x k pixel blocks: the
     block's centre is the sample point of the working-resolution pixel, so the coverage is centred
     where the hypothesis renderer samples."""
-    out = []
+    out, first = [], None
     for v, rgb in enumerate(views):
         view = names[v] if names else f"view {v}"
         if rgb is None:
@@ -54,9 +54,9 @@ def observation_from_rgb(views: list, resolution: int, names=None, expected_size
         if side % resolution:
             raise ObservationError(f"{view}: size {side} px is not a multiple of the working "
                                    f"resolution {resolution} px")
-        if v and side != out_side:
-            raise ObservationError(f"{view}: size {side} px differs from the first view's {out_side} px")
-        out_side = side
+        first = side if first is None else first
+        if side != first:
+            raise ObservationError(f"{view}: size {side} px differs from the first view's {first} px")
         k = side // resolution
         mask = block_mask_from_rgb(rgb).astype(np.float32)
         out.append(mask.reshape(resolution, k, resolution, k).mean(axis=(1, 3)))

@@ -19,10 +19,8 @@ STAIRCASE = [(np.array([0.0, 0.6, 1.2, 1.8]), np.zeros(4))]
 
 
 @pytest.fixture(scope="module")
-def ray_2cpu():
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False)
-    yield
+def ray_2cpu(ray_session):
+    yield ray_session
 
 
 def stable_set(n=8):

@@ -7,7 +7,6 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from conf import load_config
 from ipe.camera import Camera, blocks_in_view
 from ipe.render import decode_png
 from ipe.world import is_stable, visual_instability

@@ -253,7 +253,7 @@ def test_bad_scenes_get_errors_and_the_others_complete(renderer):
     assert set(samples.column("scene_id").to_pylist()) == {"good"}
 
 
-def test_ray_chunks_match_in_process_and_feed_the_physics(renderer):
+def test_ray_chunks_match_in_process_and_feed_the_physics(renderer, ray_session):
     """Real Ray: a chunk task returns exactly what the in-process call does (per-scene seeds), and
     physics_scenes gives 20 deterministic candidate towers per scene."""
     import ray
@@ -267,12 +267,8 @@ def test_ray_chunks_match_in_process_and_feed_the_physics(renderer):
                                                 for v, c in enumerate(CAMS)}})
     params = VisionParams(steps=400, burn_in=100, thin=10)
     local = infer_chunk(scenes, params, CAMS, seed=3)
-    ray.init(num_cpus=2, include_dashboard=False)
-    try:
-        s_ref, r_ref = _infer_chunk_task.remote(scenes, params, CAMS, 3)
-        remote = ray.get(s_ref), ray.get(r_ref)
-    finally:
-        ray.shutdown()
+    s_ref, r_ref = _infer_chunk_task.remote(scenes, params, CAMS, 3)
+    remote = ray.get(s_ref), ray.get(r_ref)
     assert remote[0].equals(local[0]) and remote[1].equals(local[1])
     inputs = physics_scenes(local[0])
     assert [sid for sid, _ in inputs] == ["s0", "s1", "s2"]
