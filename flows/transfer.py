@@ -11,20 +11,12 @@ Writes DATA_ROOT/reports/transfer/<config digest>/ (table3.md, table3.csv, table
 """
 import sys
 
-from conf.cli import parse_cli
 from tasks.experiments34 import run_transfer
-from tasks.runtime import init_ray
-from tasks.tracking import flow_run, ui_command
+from tasks.flowrun import report_flow
 
 
 def main(argv=None):
-    cfg = parse_cli(argv, __doc__)
-    init_ray(cfg.ray)
-    with flow_run(cfg, "transfer") as run:
-        out = run_transfer(cfg, run)
-    print(out["files"]["md"].read_text())
-    print(f"artifacts: {out['folder']}\nMLflow run {run.run_id}; UI: {ui_command(cfg)}")
-    return out
+    return report_flow(argv, __doc__, "transfer", run_transfer)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,17 @@
+"""The body shared by the report-writing flows: parse, start Ray, one MLflow parent run, print."""
+from __future__ import annotations
+
+from conf.cli import parse_cli
+from tasks.runtime import init_ray
+from tasks.tracking import flow_run, ui_command
+
+
+def report_flow(argv, doc: str, flow: str, work, report: str = "md") -> dict:
+    """Runs work(cfg, run) under a parent run named `flow`; prints its report file and where things are."""
+    cfg = parse_cli(argv, doc)
+    init_ray(cfg.ray)
+    with flow_run(cfg, flow) as run:
+        out = work(cfg, run)
+    print(out["files"][report].read_text())
+    print(f"artifacts: {out['folder']}\nMLflow run {run.run_id}; UI: {ui_command(cfg)}")
+    return out
