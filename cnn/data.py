@@ -81,11 +81,13 @@ def iter_in_order(source: Source, size: int, batch_size: int, with_ids: bool = F
     """Batches (x uint8, fall labels[, scene ids]) in scene order: evaluation."""
     columns = ("image_png", "stable", "scene_id") if with_ids else ("image_png", "stable")
     for f, rows in zip(source.files, source.rows):
+        if not rows:
+            continue
+        d = read_rows(f, rows, columns)  # one read per shard (compressed bytes); decoding is per batch
         for a in range(0, len(rows), batch_size):
-            d = read_rows(f, rows[a:a + batch_size], columns)
-            x = torch.from_numpy(np.stack([decode(p, size) for p in d["image_png"]]))
-            y = torch.tensor([not s for s in d["stable"]], dtype=torch.long)
-            yield (x, y, d["scene_id"]) if with_ids else (x, y)
+            x = torch.from_numpy(np.stack([decode(p, size) for p in d["image_png"][a:a + batch_size]]))
+            y = torch.tensor([not s for s in d["stable"][a:a + batch_size]], dtype=torch.long)
+            yield (x, y, d["scene_id"][a:a + batch_size]) if with_ids else (x, y)
 
 
 class TrainStream(IterableDataset):
