@@ -15,7 +15,7 @@ grid:
 cnn:                  # Experiment 2 at laptop scale: 10 trainings (+ pretrained AlexNet when weights are given)
   sizes: [100, 500, 2000]
   subsets: 2
-  alexnet_size: 96
+  alexnet_size: 64
   batch_size: 32
   epochs: 5
   min_steps: 80

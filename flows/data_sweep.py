@@ -23,21 +23,17 @@ small sets so that each model gets at least cnn.min_steps SGD steps; no early st
 split is taken from the training set). Pretrained AlexNet loads a local torchvision-format state dict
 (cnn.pretrained_weights); without it its rows say "not run" and why.
 """
-import json
 import sys
 import time
-from pathlib import Path
 
 from conf.cli import parse_cli
 from tasks import cnn
 from tasks.runtime import init_ray
 from tasks.stimuli import ensure_datasets
+from tasks.tables import published_results
 from tasks.tracking import flow_run, ui_command
 
-PUBLISHED = Path("/work/shared/reference/zhang2016_results.json")
-
-
-def main(argv=None, published: Path = PUBLISHED):
+def main(argv=None):
     cfg = parse_cli(argv, __doc__)
     cnn.plan(cfg)  # every config error before any compute
     init_ray(cfg.ray)
@@ -45,7 +41,7 @@ def main(argv=None, published: Path = PUBLISHED):
     ensure_datasets(cfg, ["train", *cnn.EVAL_SETS])
     with flow_run(cfg, "data_sweep") as run:
         sweep = cnn.run_sweep(cfg, run)
-        paths = cnn.write_reports(cfg, sweep, json.loads(Path(published).read_text()))
+        paths = cnn.write_reports(cfg, sweep, published_results())
         for p in paths.values():
             run.log_artifact(p, "reports")
         run.log_metrics({"sweep_seconds": time.perf_counter() - t0, "n_trainings": len(sweep["records"])})
