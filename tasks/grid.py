@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from conf import Config
 from tasks import store
-from tasks.physics import SCHEMA, _simulate_chunk_task, physics_params
+from tasks.physics import SCHEMA, simulate_chunk_task, physics_params
 
 
 def cell_name(sigma: float, phi: float) -> str:
@@ -48,7 +48,7 @@ def run_grid(cfg: Config, scenes: list, *, model: str, force_scale: float, input
     owner, parts = {}, {c: [] for c in missing}
     for c in missing:
         for chunk in chunks:
-            ref = _simulate_chunk_task.remote(chunk, [c], cfg.physics.n_runs, cfg.seed, params, model)
+            ref = simulate_chunk_task.remote(chunk, [c], cfg.physics.n_runs, cfg.seed, params, model)
             owner[ref] = c
     desc = f"{model} fs={force_scale:g}: {len(missing)}/{len(cells)} cells to simulate"
     with tqdm(total=len(owner), desc=desc, unit="task", disable=not progress) as bar:

@@ -57,7 +57,7 @@ def simulate_chunk(scenes, cells, n_runs: int, seed: int, params: PhysicsParams,
 
 
 # max_retries covers a dead worker; results are deterministic, so a retry returns the same rows.
-_simulate_chunk_task = ray.remote(max_retries=3)(simulate_chunk)
+simulate_chunk_task = ray.remote(max_retries=3)(simulate_chunk)
 
 
 def _check_scenes(scenes) -> list[tuple[str, list]]:
@@ -109,7 +109,7 @@ def sweep(cfg: Config, scenes, *, model: str = "ipe_perfect", sigmas=None, phis=
         raise ConfigError(f"physics.scenes_per_task: must be >= 1, got {per_task}")
     init_ray(cfg.ray)
     params_ref = ray.put(params)
-    refs = [_simulate_chunk_task.remote(scenes[a:a + per_task], cells, cfg.physics.n_runs, cfg.seed,
+    refs = [simulate_chunk_task.remote(scenes[a:a + per_task], cells, cfg.physics.n_runs, cfg.seed,
                                         params_ref, model)
             for a in range(0, len(scenes), per_task)]
     table = pa.concat_tables(ray.get(refs)).sort_by([("scene_id", "ascending"), ("sigma", "ascending"),
