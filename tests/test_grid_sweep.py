@@ -136,20 +136,29 @@ def test_a_killed_run_resumes_with_identical_results(first_run, tmp_path, ray_se
     assert sorted(ours, key=key) == sorted(theirs, key=key)
 
 
-def _simulate_workers():
+def _simulate_workers(raylet: int):
+    """PIDs of this cluster's workers running a simulation task (children of our raylet only: other
+    Ray instances on the machine are not ours to kill)."""
     pids = []
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
             try:
-                if (d / "cmdline").read_bytes().startswith(b"ray::simulate_chunk"):
-                    pids.append(int(d.name))
-            except OSError:
-                pass
+                busy = (d / "cmdline").read_bytes().startswith(b"ray::simulate_chunk")
+                ppid = int(next(l for l in (d / "status").read_text().splitlines() if l.startswith("PPid:")).split()[1])
+            except (OSError, StopIteration, ValueError):
+                continue
+            if busy and ppid == raylet:
+                pids.append(int(d.name))
     return pids
 
 
-def test_a_worker_killed_mid_task_is_retried_without_changing_results(first_run, tmp_path):
+def _raylet_pid(ray):
+    return ray.get(ray.remote(lambda: os.getppid()).remote())
+
+
+def test_a_worker_killed_mid_task_is_retried_without_changing_results(first_run, tmp_path, ray_session):
     root, out = first_run
+    raylet = _raylet_pid(ray_session)
     args = [f"data_root={tmp_path}", *[a for a in TINY if not a.startswith("physics.n_runs")], "physics.n_runs=6"]
     cfg = config_from_argv(args)
     ensure_datasets(cfg, ["test"], progress=False)
@@ -159,7 +168,7 @@ def test_a_worker_killed_mid_task_is_retried_without_changing_results(first_run,
     def killer():
         deadline = time.time() + 60
         while time.time() < deadline and not kills:
-            pids = _simulate_workers()
+            pids = _simulate_workers(raylet)
             if pids:
                 os.kill(pids[0], signal.SIGKILL)
                 kills.append(pids[0])
