@@ -84,8 +84,9 @@ class PhysicsConf:
     duration: float = _f(2.0, "simulated time per run, s", min=0.0, min_exclusive=True)
     force_duration: float = _f(1.0, "the perturbation force acts during this first part of the run, s", min=0.0)
     force_hz: float = _f(50.0, "rate at which the force direction is redrawn, Hz", min=0.0, min_exclusive=True)
-    force_scale: float = _f(1.0, "Newtons per unit of phi: 1 = the paper read literally; flows/calibrate.py fits it",
-                            min=0.0)
+    force_scale: float = _f(461.0, "Newtons per unit of phi. 461 was fitted to Table 1 by flows/calibrate.py "
+                            "(docs/calibration.md); 1 = the paper read literally (every grid shows both)",
+                            min=0.0, min_exclusive=True)
     force_per_block: bool = _f(True, "Experiment 4: scale the force by (number of blocks / 4)")
     fall_threshold: float = _f(0.2, "a run is a fall if the top block's height changed by more than this, m", min=0.0)
     move_threshold: float = _f(0.1, "a block moved if its centre travelled more than this, m (graded response)", min=0.0)
