@@ -1,12 +1,12 @@
 # The default: the same code paths as the paper profile, smaller numbers, minutes on two cores.
 stimuli:
-  n_test: 100
+  n_test: 50          # 4 grids x 25 cells x 50 scenes x 10 runs: Experiment 1 in under 10 min on 2 cores
   n_train: 2000
   n_boundary: 20
   n_transfer: 40
   chunk_size: 250
 physics:
-  n_runs: 20
+  n_runs: 10          # the paper's 20 in profile=paper
 vision:
   steps: 5000
 grid:
