@@ -90,15 +90,16 @@ def render_scenes(spec: DatasetSpec, start: int, stop: int, cfg: Config) -> pa.T
     renderer = _renderer(size, r.shadows)
     cams = camera_distribution(cfg)
     views = fixed_views(r.view_step_deg, cams) if spec.with_views else []
-    rows = []
+    cols = {name: [] for name in SCHEMA.names}  # column-wise: Table.from_pylist cost 4 ms a scene
     for i in range(start, stop):
         scene = make_scene(spec, i, cfg.seed, cams, cfg.world.offset_sd4, size)
         bx, by = scene["block_x"], scene["block_y"]
         scene["image_png"] = encode_png(renderer.render(bx, by, Camera.from_record(scene), r.image_size))
         for col, view in zip(VIEW_COLUMNS, views):
             scene[col] = encode_png(renderer.render(bx, by, view, r.view_size))
-        rows.append(scene)
-    return pa.Table.from_pylist(rows, schema=SCHEMA)
+        for name, values in cols.items():
+            values.append(scene.get(name))
+    return pa.table(cols, schema=SCHEMA)
 
 
 def write_shard(spec: DatasetSpec, start: int, stop: int, cfg: Config) -> int:
