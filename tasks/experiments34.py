@@ -12,7 +12,8 @@ import pyarrow.parquet as pq
 
 from conf import Config
 from tasks import store
-from tasks.ipe_eval import accuracy, human_accuracy, ipe_predictions, truth
+from tasks.grid import accuracy
+from tasks.ipe_eval import human_accuracy, ipe_predictions, truth
 from tasks.responses import human_fall_proportions
 from tasks.tables import published_results, rows_csv
 from tasks.tracking import FlowRun
@@ -44,7 +45,7 @@ def _cnn_rows(table: pa.Table, sets, label_sizes) -> list[dict]:
     rows = []
     for net in dict.fromkeys(d["network"]):
         trained = sorted({s for n, s in zip(d["network"], d["train_size"]) if n == net})
-        for size in [s for s in label_sizes(trained)]:
+        for size in label_sizes(trained):
             row = {"model": f"{NETWORK_NAMES.get(net, net)} ({size:,})", "kind": "cnn"}
             for name in sets:
                 accs = []

@@ -64,20 +64,24 @@ def run_grid(cfg: Config, scenes: list, *, model: str, force_scale: float, input
     return pa.concat_tables([pq.read_table(folder / cell_name(*c), schema=SCHEMA) for c in cells])
 
 
+def accuracy(pred_fall, stable) -> dict:
+    """Percent correct on all, stable and unstable towers."""
+    pf, st = np.asarray(pred_fall, bool), np.asarray(stable, bool)
+    right = pf != st
+    pct = lambda m: float(100 * right[m].mean()) if m.any() else float("nan")  # noqa: E731
+    return {"n": int(len(pf)), "acc_all": pct(np.ones_like(st)), "acc_stable": pct(st), "acc_unstable": pct(~st)}
+
+
 def cell_accuracy(pred: pa.Table, stable: dict) -> list[dict]:
     """Per (sigma, phi): accuracy on all, stable and unstable towers (pred_fall vs ground truth)."""
-    d = pred.select(["scene_id", "sigma", "phi", "pred_fall", "p_fall"]).to_pydict()
+    d = pred.select(["scene_id", "sigma", "phi", "pred_fall"]).to_pydict()
     by_cell: dict = {}
     for sid, s, p, pf in zip(d["scene_id"], d["sigma"], d["phi"], d["pred_fall"]):
-        by_cell.setdefault((s, p), []).append((pf, not stable[sid]))
+        by_cell.setdefault((s, p), []).append((pf, stable[sid]))
     out = []
     for (s, p), rows in sorted(by_cell.items()):
-        a = np.array(rows, bool)
-        right = a[:, 0] == a[:, 1]
-        unstable = a[:, 1]
-        out.append({"sigma": s, "phi": p, "n": len(a), "acc_all": 100 * right.mean(),
-                    "acc_stable": 100 * right[~unstable].mean() if (~unstable).any() else float("nan"),
-                    "acc_unstable": 100 * right[unstable].mean() if unstable.any() else float("nan")})
+        pred_fall, st = zip(*rows)
+        out.append({"sigma": s, "phi": p, **accuracy(pred_fall, st)})
     return out
 
 

@@ -40,14 +40,6 @@ def truth(cfg: Config, names) -> dict[str, bool]:
     return out
 
 
-def accuracy(pred_fall, stable) -> dict:
-    """Percent correct on all, stable and unstable towers."""
-    pf, st = np.asarray(pred_fall, bool), np.asarray(stable, bool)
-    right = pf != st
-    pct = lambda m: float(100 * right[m].mean()) if m.any() else float("nan")  # noqa: E731
-    return {"n": int(len(pf)), "acc_all": pct(np.ones_like(st)), "acc_stable": pct(st), "acc_unstable": pct(~st)}
-
-
 def human_accuracy(human: dict[str, float], stable: dict[str, bool], scene_ids) -> dict | None:
     """Mean fraction of correct human answers over the scenes with responses (None when none have)."""
     ids = [s for s in scene_ids if s in human]

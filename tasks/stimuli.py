@@ -208,4 +208,5 @@ def read_dataset(cfg: Config, name: str, columns=None) -> pa.Table:
 
 def dataset_fingerprint(cfg: Config, name: str) -> str:
     """Digest of a dataset's recipe and size: what MLflow records about an input."""
-    return f"{dataset_digest(cfg, dataset_specs(cfg)[name])}-{dataset_specs(cfg)[name].n_scenes}"
+    spec = dataset_specs(cfg)[name]
+    return f"{dataset_digest(cfg, spec)}-{spec.n_scenes}"
