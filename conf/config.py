@@ -62,7 +62,8 @@ class RenderConf:
     target_sd: float = _f(0.2, "noise (sd, m, per axis) added to the tower centre the camera aims at", min=0.0)
     roll_sd_deg: float = _f(2.0, "camera roll about its line of sight, sd (degrees)", min=0.0)
     view_step_deg: float = _f(45.0, "angle between the IPE's three fixed viewpoints, degrees", min=0.0, max=120.0)
-    shadows: bool = _f(False, "render shadows (about 3x the rendering time)")
+    walls: bool = _f(True, "the field's 4 m walls, as in the paper (painted, nearly free)")
+    shadows: bool = _f(False, "render shadows (the field is then drawn, not painted: about 8x the rendering time)")
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ computeProjectionMatrixFOV build them (tested), so numpy code can project what T
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -34,13 +35,17 @@ class Camera:
         f = _unit(np.asarray(self.target, float) - self.eye)
         up = np.array([0.0, 0.0, 1.0])
         a = np.radians(self.roll_deg)
-        return up * np.cos(a) + np.cross(f, up) * np.sin(a) + f * np.dot(f, up) * (1 - np.cos(a))
+        return up * np.cos(a) + _cross(f, up) * np.sin(a) + f * np.dot(f, up) * (1 - np.cos(a))
 
     def view_matrix(self) -> np.ndarray:
+        return self._view.copy()
+
+    @cached_property  # a frozen camera's matrices never change; a scene's camera is used several times
+    def _view(self) -> np.ndarray:
         eye, target = self.eye, np.asarray(self.target, float)
         f = _unit(target - eye)
-        s = _unit(np.cross(f, self.up()))
-        u = np.cross(s, f)
+        s = _unit(_cross(f, self.up()))
+        u = _cross(s, f)
         m = np.eye(4)
         m[0, :3], m[1, :3], m[2, :3] = s, u, -f
         m[:3, 3] = -m[:3, :3] @ eye
@@ -55,9 +60,13 @@ class Camera:
         m[3, 2] = -1.0
         return m
 
+    @cached_property
+    def _pybullet_matrices(self) -> tuple[list, list]:
+        return (self._view.T.ravel().tolist(), self.projection_matrix().T.ravel().tolist())
+
     def pybullet_matrices(self) -> tuple[list, list]:
         """(viewMatrix, projectionMatrix) as the flat column-major lists getCameraImage takes."""
-        return (self.view_matrix().T.ravel().tolist(), self.projection_matrix().T.ravel().tolist())
+        return self._pybullet_matrices
 
     def as_record(self) -> dict:
         tx, ty, tz = self.target
@@ -128,13 +137,19 @@ def block_corners(block_x, block_y, size: float = 1.0) -> np.ndarray:
 def project(points: np.ndarray, cam: Camera) -> np.ndarray:
     """World points (..., 3) -> normalised device coordinates (..., 3); x right, y up, in [-1, 1] if seen."""
     p = np.concatenate([points, np.ones(points.shape[:-1] + (1,))], axis=-1)
-    clip = p @ (cam.projection_matrix() @ cam.view_matrix()).T
+    clip = p @ (cam.projection_matrix() @ cam._view).T
     return clip[..., :3] / clip[..., 3:4]
 
 
 def blocks_in_view(block_x, block_y, cam: Camera, size: float = 1.0, margin: float = 0.02) -> bool:
     ndc = project(block_corners(block_x, block_y, size), cam)
     return bool(np.all(np.abs(ndc[..., :2]) <= 1.0 - margin) and np.all(np.abs(ndc[..., 2]) < 1.0))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The cross product of two 3-vectors: np.cross costs 0.1 ms in its axis handling, a third of the time
+    it takes to make a scene."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -49,7 +49,8 @@ def experiment_specs(n_test: int, n_train: int, n_boundary: int, n_transfer: int
 
 def make_scene(spec: DatasetSpec, index: int, seed: int, cameras: CameraDistribution, offset_sd4: float,
                size: float = 1.0) -> dict:
-    """The geometry, ground truth and camera of scene `index` of a dataset (no pixels)."""
+    """The geometry, ground truth and camera of scene `index` of a dataset (no pixels): the Parquet row's
+    fields, plus the Camera object itself."""
     tower_rng = rng_for(seed, spec.name, index, "tower")
     camera_rng = rng_for(seed, spec.name, index, "camera")
     sd = offset_sd_for(spec.n_blocks, offset_sd4)
@@ -75,4 +76,5 @@ def make_scene(spec: DatasetSpec, index: int, seed: int, cameras: CameraDistribu
         "stable": bool(is_stable(bx, by, size)),
         "visual_instability": float(visual_instability(bx, by)),
         **cam.as_record(),
+        "camera": cam,  # the same camera as the cam_* fields, with its matrices already computed
     }

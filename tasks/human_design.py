@@ -88,7 +88,7 @@ def catch_file(cfg: Config, design: Design) -> Path:
 def render_catches(cfg: Config, design: Design) -> pa.Table:
     size, cams = cfg.world.block_size, camera_distribution(cfg)
     rows = []
-    with TowerRenderer(size, cfg.render.shadows) as renderer:
+    with TowerRenderer(size, cfg.render.shadows, cfg.render.walls) as renderer:
         for cid, g, k, stable in catch_plan(len(design.groups), cfg.human.catch_per_kind):
             bx, by, direction = catch_tower(cfg.seed, g, k, stable, size=size)
             # The overhang of an unstable catch is seen side-on; stable ones get the stimuli's camera.

@@ -19,8 +19,8 @@ import ray
 from tqdm import tqdm
 
 from conf import Config, ConfigError
-from ipe.camera import Camera, CameraDistribution, fixed_views
-from ipe.render import TowerRenderer, encode_png
+from ipe.camera import CameraDistribution, fixed_views
+from ipe.render import RENDERER_VERSION, TowerRenderer, encode_png
 from ipe.scenes import DatasetSpec, experiment_specs, make_scene
 from tasks import store
 
@@ -56,7 +56,7 @@ def dataset_dir(cfg: Config, name: str) -> Path:
 
 def dataset_digest(cfg: Config, spec: DatasetSpec) -> str:
     """What the pixels of a scene depend on; the number of scenes is left out, so a set can grow."""
-    recipe = {"schema": SCHEMA_VERSION, "seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
+    recipe = {"schema": SCHEMA_VERSION, "renderer": RENDERER_VERSION, "seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
               "render": dataclasses.asdict(cfg.render), "chunk_size": cfg.stimuli.chunk_size,
               "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
@@ -75,11 +75,11 @@ def shard_name(start: int, stop: int) -> str:
 _RENDERERS: dict = {}
 
 
-def _renderer(size: float, shadows: bool) -> TowerRenderer:
+def _renderer(size: float, shadows: bool, walls: bool) -> TowerRenderer:
     """One pybullet client per worker process, made inside the task and kept for its later tasks."""
-    key = (size, shadows)
+    key = (size, shadows, walls)
     if key not in _RENDERERS:
-        _RENDERERS[key] = TowerRenderer(size, shadows)
+        _RENDERERS[key] = TowerRenderer(size, shadows, walls)
     return _RENDERERS[key]
 
 
@@ -87,19 +87,19 @@ def render_scenes(spec: DatasetSpec, start: int, stop: int, cfg: Config) -> pa.T
     """Scenes start..stop-1 of a dataset: geometry, ground truth, camera, the stimulus and (test sets)
     the IPE's three fixed views, as one Arrow table."""
     size, r = cfg.world.block_size, cfg.render
-    renderer = _renderer(size, r.shadows)
+    renderer = _renderer(size, r.shadows, r.walls)
     cams = camera_distribution(cfg)
     views = fixed_views(r.view_step_deg, cams) if spec.with_views else []
-    cols = {name: [] for name in SCHEMA.names}  # column-wise: Table.from_pylist cost 4 ms a scene
-    for i in range(start, stop):
-        scene = make_scene(spec, i, cfg.seed, cams, cfg.world.offset_sd4, size)
+    # All geometry first, then all pixels: interleaved, each render evicts the sampler's code and data
+    # from the caches, and a scene cost 0.4 ms more to make (measured, benchmarks/bench_stimuli.py).
+    scenes = [make_scene(spec, i, cfg.seed, cams, cfg.world.offset_sd4, size) for i in range(start, stop)]
+    for scene in scenes:
         bx, by = scene["block_x"], scene["block_y"]
-        scene["image_png"] = encode_png(renderer.render(bx, by, Camera.from_record(scene), r.image_size))
+        scene["image_png"] = encode_png(renderer.render(bx, by, scene["camera"], r.image_size))
         for col, view in zip(VIEW_COLUMNS, views):
             scene[col] = encode_png(renderer.render(bx, by, view, r.view_size))
-        for name, values in cols.items():
-            values.append(scene.get(name))
-    return pa.table(cols, schema=SCHEMA)
+    # column-wise: Table.from_pylist cost 4 ms a scene
+    return pa.table({name: [scene.get(name) for scene in scenes] for name in SCHEMA.names}, schema=SCHEMA)
 
 
 def write_shard(spec: DatasetSpec, start: int, stop: int, cfg: Config) -> int:

@@ -3,7 +3,7 @@ import pybullet as pb
 import pytest
 
 from ipe.camera import NEAR, FAR, Camera, CameraDistribution, blocks_in_view, fixed_views, project, sample_camera
-from ipe.render import TowerRenderer, decode_png, encode_png
+from ipe.render import TowerRenderer, decode_png, encode_png, field_labels
 from ipe.scenes import experiment_specs, make_scene
 from ipe.seeding import rng_for
 from ipe.world import sample_tower
@@ -88,6 +88,16 @@ def test_rendering_is_deterministic_and_png_roundtrips(renderer):
     png = encode_png(img1)
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     np.testing.assert_array_equal(decode_png(png), img1)
+    assert Camera.from_record(a) == a["camera"]  # the record and the object describe one camera
+
+
+def test_png_up_filter_wraps_modulo_256():
+    """Noise makes every row differ from the one above, with both signs: the Up filter's byte arithmetic
+    must wrap as PNG decoders undo it."""
+    noise = rng_for("test", "png").integers(0, 256, size=(37, 53, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(decode_png(encode_png(noise)), noise)
+    view = np.dstack([noise, np.full((37, 53), 255, np.uint8)])[..., :3]  # a strided RGB view, as from RGBA
+    np.testing.assert_array_equal(decode_png(encode_png(view)), noise)
 
 
 def test_blocks_are_saturated_and_background_is_grey(renderer):
@@ -96,3 +106,31 @@ def test_blocks_are_saturated_and_background_is_grey(renderer):
     rgb, mask = renderer.render(bx, by, fixed_views()[0], 128, segmentation=True)
     sat = rgb.max(-1).astype(int) - rgb.min(-1)
     assert np.mean(sat[mask] > 60) > 0.97 and np.mean(sat[~mask] < 30) > 0.99
+
+
+@pytest.mark.parametrize("walls", [True, False])
+def test_painted_field_matches_tinyrenderer_drawing_it(walls):
+    """The field is painted, not drawn (ipe/render.py): against TinyRenderer drawing real field bodies,
+    on stimulus cameras (free and Experiment 3's restricted ones) and the IPE's fixed views, only pixels
+    on the field's edges may differ."""
+    specs = experiment_specs(10, 10, 10, 10)
+    painted, drawn = TowerRenderer(walls=walls), TowerRenderer(walls=walls, painted_field=False)
+    with painted, drawn:
+        labels_seen = set()
+        for name in ("train", "boundary_vi3"):
+            for i in range(6):
+                s = make_scene(specs[name], i, 5, CameraDistribution(), 0.29)
+                for cam, size in [(s["camera"], 256)] + [(v, 128) for v in fixed_views(45.0)]:
+                    a = painted.render(s["block_x"], s["block_y"], cam, size)
+                    b = drawn.render(s["block_x"], s["block_y"], cam, size)
+                    assert (a != b).any(axis=-1).mean() < 0.01
+                    labels_seen |= set(np.unique(field_labels(cam, size, size, walls)).tolist())
+        assert {0, 1} <= labels_seen and (labels_seen > {0, 1}) == walls  # sky, floor, and walls when built
+
+
+def test_painted_field_needs_the_camera_inside_it():
+    outside = Camera(20.0, 0.3, 3.0, (0.0, 0.0, 2.0), 0.0, 32.0)
+    with TowerRenderer() as r, pytest.raises(ValueError, match="camera"):
+        r.render(np.zeros(4), np.zeros(4), outside, 64)
+    with pytest.raises(ValueError, match="painted_field"):
+        TowerRenderer(shadows=True, painted_field=True)
