@@ -1,14 +1,15 @@
 """IPE physics: the fast simulation (ipe/physics.py) against the naive one, and 1 vs 2 Ray workers.
 
 Naive: resetSimulation and recreate everything (ground, shapes, bodies) for every simulation, default
-(reduced) coordinates, always the full 200 steps. Fast: maximal coordinates, ground and collision shape
-kept, bodies removed and recreated, early stop. Both see the same towers, noise and force directions,
-so their fall outcomes are compared run by run.
+(reduced) coordinates, always the full 200 steps. Fast: ipe/physics.py (maximal coordinates, ground and
+collision shape kept, bodies removed and recreated, early stop); fast_reduced: the same with pybullet's
+default multibodies. All see the same towers, noise and force directions, so their fall outcomes are
+compared run by run.
 
     .venv/bin/python benchmarks/bench_physics.py [--towers 500] [--force-scale S] [--out benchmarks/results/physics.json]
 
---force-scale defaults to the fitted one in DATA_ROOT/calibration/force_scale.json if present (else 350,
-about what Table 1 needs); phi = 40 is run both literally (40 N) and at that scale.
+--force-scale defaults to the fitted one in DATA_ROOT/calibration/force_scale.json if present, else the
+config's default (461, fitted to Table 1); phi = 40 is run both literally (40 N) and at that scale.
 """
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ SIGMAS = (0.0, 0.1)
 PAPER_SIMS = 1000 * 25 * 20  # the paper's grid: 1,000 scenes x 25 cells x 20 runs
 
 
-def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, c: int) -> bool:
+def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, c: int,
+               maximal: bool = False) -> bool:
     pb.resetSimulation(physicsClientId=c)
     pb.setGravity(0, 0, -p.gravity, physicsClientId=c)
     pb.setTimeStep(p.dt, physicsClientId=c)
@@ -46,7 +48,8 @@ def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.Physic
     shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[p.block_size / 2] * 3, physicsClientId=c)
     bodies = []
     for xyz in start:
-        b = pb.createMultiBody(p.density * p.block_size ** 3, shape, basePosition=xyz.tolist(), physicsClientId=c)
+        b = pb.createMultiBody(p.density * p.block_size ** 3, shape, basePosition=xyz.tolist(),
+                               useMaximalCoordinates=maximal, physicsClientId=c)
         pb.changeDynamics(b, -1, lateralFriction=f, restitution=r, physicsClientId=c)
         bodies.append(b)
     half = p.block_size / 2
@@ -64,15 +67,20 @@ def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.Physic
 
 
 def compare(towers, settings, p: ph.PhysicsParams):
-    """Interleaved per simulation (naive, then fast, same draws), so machine load hits both alike."""
+    """Interleaved per simulation (same draws for every method), so machine load hits all alike.
+
+    naive: pybullet's defaults (multibodies), a fresh world and all 200 steps. fast: ipe/physics.py as
+    configured (maximal coordinates). fast_reduced: ipe/physics.py with pybullet's default multibodies.
+    naive_maximal: a fresh world and all 200 steps with maximal coordinates, which isolates what the
+    world reuse and the early stop change (nothing, if they are right)."""
     c = pb.connect(pb.DIRECT)
     world = ph._world()
-    world.configure(p)
-    full = ph.PhysicsParams(**{**p.__dict__, "early_stop": False})
+    reduced = ph.PhysicsParams(**{**p.__dict__, "maximal_coordinates": False})
     out = {}
     for label, sigma, newtons in settings:
-        t_naive = t_fast = 0.0
-        same = same_early = rule_naive = rule_fast = 0
+        t = dict.fromkeys(("naive", "fast", "fast_reduced"), 0.0)
+        same = dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal"), 0)
+        rule = dict.fromkeys(("naive", "fast"), 0)
         for i, (bx, by) in enumerate(towers):
             rng = rng_for("bench_physics", i, 0, sigma, newtons)
             noise, angles = ph._run_draws(rng, len(bx), sigma, p)
@@ -83,36 +91,43 @@ def compare(towers, settings, p: ph.PhysicsParams):
             world.configure(p)
             b, _ = ph.run_once(world, start, angles, newtons, p)
             t2 = time.perf_counter()
-            t_naive += t1 - t0
-            t_fast += t2 - t1
-            same += a == b
-            # which lever a disagreement comes from: the early stop alone (fast vs fast run to 2 s) ...
-            same_early += b == ph.run_once(world, start, angles, newtons, full)[0]
-            if newtons == 0:  # ... and, unforced, who agrees with the centre-of-mass rule
+            r, _ = ph.run_once(world, start, angles, newtons, reduced)
+            t3 = time.perf_counter()
+            t["naive"] += t1 - t0
+            t["fast"] += t2 - t1
+            t["fast_reduced"] += t3 - t2
+            same["fast"] += a == b
+            same["fast_reduced"] += a == r
+            same["fast_vs_naive_maximal"] += b == naive_once(start, angles, newtons, p, c, maximal=True)
+            if newtons == 0:  # unforced: who agrees with the centre-of-mass rule
                 unstable = not is_stable(start[:, 0], start[:, 1])
-                rule_naive += a == unstable
-                rule_fast += b == unstable
+                rule["naive"] += a == unstable
+                rule["fast"] += b == unstable
         n = len(towers)
-        out[label] = {"sigma": sigma, "force_newtons": newtons, "naive_ms": 1e3 * t_naive / n,
-                      "fast_ms": 1e3 * t_fast / n, "speedup": t_naive / t_fast, "agreement": same / n,
-                      "agreement_early_stop_only": same_early / n}
+        row = {"sigma": sigma, "force_newtons": newtons, **{f"{k}_ms": 1e3 * v / n for k, v in t.items()},
+               "speedup": t["naive"] / t["fast"], "speedup_reduced": t["naive"] / t["fast_reduced"],
+               **{f"agreement_{k}": v / n for k, v in same.items()}}
         if newtons == 0:
-            out[label].update(rule_agreement_naive=rule_naive / n, rule_agreement_fast=rule_fast / n)
-        print(f"  {label:28s} naive {out[label]['naive_ms']:6.2f} ms  fast {out[label]['fast_ms']:6.2f} ms  "
-              f"x{out[label]['speedup']:.2f}  same outcome {same}/{n} (early stop alone {same_early}/{n})", flush=True)
+            row.update(rule_agreement_naive=rule["naive"] / n, rule_agreement_fast=rule["fast"] / n)
+        out[label] = row
+        print(f"  {label:30s} naive {row['naive_ms']:6.2f} ms | fast {row['fast_ms']:6.2f} ms x{row['speedup']:.2f}, "
+              f"same {same['fast']}/{n} (vs naive with maximal coordinates {same['fast_vs_naive_maximal']}/{n}) | "
+              f"fast_reduced {row['fast_reduced_ms']:6.2f} ms x{row['speedup_reduced']:.2f}, same {same['fast_reduced']}/{n}",
+              flush=True)
     pb.disconnect(c)
     return out
 
 
-def _chunk(towers, sigma, newtons, p, offset):
+def _chunk(towers, sigma, newtons, p, offset, runs=4):
     t = time.perf_counter()
     for i, tower in enumerate(towers):
-        ph.simulate_falls([tower], sigma, newtons, 1, ("bench_physics_ray", offset + i), p)
+        ph.simulate_falls([tower], sigma, newtons, runs, ("bench_physics_ray", offset + i), p)
     return time.perf_counter() - t
 
 
 def ray_scaling(towers, sigma, newtons, p, n_chunks=8):
-    """Same chunks run with tasks needing 2 CPUs (one at a time) and 1 CPU (two at a time)."""
+    """Same chunks (4 runs per tower: seconds of work each, as in the sweep) run with tasks needing 2 CPUs
+    (one at a time) and 1 CPU (two at a time)."""
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     size = math.ceil(len(towers) / n_chunks)
     chunks = [(towers[a:a + size], a) for a in range(0, len(towers), size)]
@@ -129,10 +144,13 @@ def ray_scaling(towers, sigma, newtons, p, n_chunks=8):
 
 
 def default_scale() -> float:
+    """The fitted scale in DATA_ROOT/calibration/force_scale.json if flows/calibrate.py wrote one, else the
+    config's default (itself fitted, docs/calibration.md)."""
     path = Path(os.environ.get("DATA_ROOT", ROOT / "data")) / "calibration" / "force_scale.json"
     if path.exists():
         return float(json.loads(path.read_text())["force_scale"])
-    return 350.0
+    from conf.config import PhysicsConf
+    return float(PhysicsConf().force_scale)
 
 
 def main(argv=None):
@@ -155,30 +173,45 @@ def main(argv=None):
     print(f"{a.towers} towers x {len(settings)} settings, naive vs fast, one core:", flush=True)
     per = compare(towers, settings, p)
     n_total = a.towers * len(settings)
-    naive_ms = sum(v["naive_ms"] for v in per.values()) / len(per)
-    fast_ms = sum(v["fast_ms"] for v in per.values()) / len(per)
-    agreement = sum(v["agreement"] for v in per.values()) / len(per)
-    agreement_early = sum(v["agreement_early_stop_only"] for v in per.values()) / len(per)
+
+    def mean(key):
+        return sum(v[key] for v in per.values()) / len(per)
+
+    naive_ms, fast_ms, reduced_ms = mean("naive_ms"), mean("fast_ms"), mean("fast_reduced_ms")
     print("Ray scaling (fast simulation, calibrated force, sigma=0.1):", flush=True)
     walls = ray_scaling(towers, 0.1, 40.0 * scale, p)
     ratio = walls[1] / walls[2]
     # The paper's grid: one phi=0 column, four forced columns (~phi 40 x scale), mean over both sigmas.
-    grid_ms = (np.mean([per[f"sigma={s} phi=0"]["fast_ms"] for s in SIGMAS])
-               + 4 * np.mean([per[f"sigma={s} phi=40 x {scale:g} N"]["fast_ms"] for s in SIGMAS])) / 5
+    def grid_ms(key):
+        return (np.mean([per[f"sigma={s} phi=0"][key] for s in SIGMAS])
+                + 4 * np.mean([per[f"sigma={s} phi=40 x {scale:g} N"][key] for s in SIGMAS])) / 5
+
+    forced = [v for v in per.values() if v["force_newtons"] > p.holding_force()]
+    weak = [v for v in per.values() if v["force_newtons"] <= p.holding_force()]
     result = {
         "towers": a.towers, "simulations_per_method": n_total, "force_scale": scale,
         "naive_ms_per_sim": naive_ms, "fast_ms_per_sim": fast_ms, "speedup": naive_ms / fast_ms,
-        "outcome_agreement": agreement, "outcome_agreement_early_stop_only": agreement_early,
+        "outcome_agreement": mean("agreement_fast"),
+        "outcome_agreement_unforced_or_weak_force": float(np.mean([v["agreement_fast"] for v in weak])),
+        "outcome_agreement_calibrated_force": float(np.mean([v["agreement_fast"] for v in forced])),
+        "outcome_agreement_vs_naive_with_maximal_coordinates": mean("agreement_fast_vs_naive_maximal"),
+        "fast_reduced_ms_per_sim": reduced_ms, "speedup_reduced": naive_ms / reduced_ms,
+        "outcome_agreement_reduced": mean("agreement_fast_reduced"),
         "per_setting": per,
         "ray_1_worker_s": walls[1], "ray_2_workers_s": walls[2], "ray_2_vs_1_speedup": ratio,
-        "paper_grid_simulations": PAPER_SIMS, "paper_grid_fast_ms_per_sim_one_core": grid_ms,
-        "paper_grid_projected_s_on_2_cores": PAPER_SIMS * grid_ms / 1e3 / ratio,
+        "paper_grid_simulations": PAPER_SIMS, "paper_grid_fast_ms_per_sim_one_core": grid_ms("fast_ms"),
+        "paper_grid_projected_s_on_2_cores": PAPER_SIMS * grid_ms("fast_ms") / 1e3 / ratio,
+        "paper_grid_projected_s_on_2_cores_reduced": PAPER_SIMS * grid_ms("fast_reduced_ms") / 1e3 / ratio,
         "notes": "ms are means over settings (each setting equally weighted); the projection weights one phi=0 "
                  "and four calibrated-force columns and divides by the measured 2-worker speedup.",
     }
-    print(f"naive {naive_ms:.2f} ms/sim, fast {fast_ms:.2f} ms/sim: x{naive_ms / fast_ms:.2f}; "
-          f"same outcome {100 * agreement:.2f}% (early stop alone {100 * agreement_early:.2f}%); 2 workers x{ratio:.2f}; paper grid on 2 cores "
-          f"~{result['paper_grid_projected_s_on_2_cores'] / 60:.1f} min", flush=True)
+    print(f"naive {naive_ms:.2f} ms/sim, fast {fast_ms:.2f} ms/sim: x{naive_ms / fast_ms:.2f}; same outcome "
+          f"{100 * result['outcome_agreement']:.2f}% (unforced/weak {100 * result['outcome_agreement_unforced_or_weak_force']:.2f}%, "
+          f"calibrated force {100 * result['outcome_agreement_calibrated_force']:.2f}%; vs naive with maximal "
+          f"coordinates {100 * result['outcome_agreement_vs_naive_with_maximal_coordinates']:.2f}%); "
+          f"fast_reduced x{naive_ms / reduced_ms:.2f}, same {100 * result['outcome_agreement_reduced']:.2f}%; "
+          f"2 workers x{ratio:.2f}; paper grid on 2 cores ~{result['paper_grid_projected_s_on_2_cores'] / 60:.1f} min "
+          f"(reduced {result['paper_grid_projected_s_on_2_cores_reduced'] / 60:.1f} min)", flush=True)
     write_json(result, Path(a.out))
 
 

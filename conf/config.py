@@ -93,6 +93,8 @@ class PhysicsConf:
     move_threshold: float = _f(0.1, "a block moved if its centre travelled more than this, m (graded response)", min=0.0)
     n_runs: int = _f(20, "noisy simulations per scene and (sigma, phi)", min=1)
     early_stop: bool = _f(True, "end a run once its outcome is decided (after the force period)")
+    maximal_coordinates: bool = _f(True, "Bullet rigid bodies (like the paper's ODE), 2x cheaper a step; false = "
+                                   "pybullet's default multibodies (see benchmarks/results/physics.json)")
     scenes_per_task: int = _f(25, "scenes per Ray task in the sigma x phi sweep (each task runs every cell)",
                               min=1)
 

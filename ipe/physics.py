@@ -7,13 +7,16 @@ force of magnitude phi (times `force_scale` N, see flows/calibrate.py) acts at t
 face of the bottom block, its direction drawn uniformly from (0, 2 pi) and redrawn at 50 Hz. A run is a
 fall if the top block's height changed by more than 0.2 m at the end.
 
-Speed (benchmarks/bench_physics.py): maximal coordinates, one pybullet client per process holding the
-ground and the cube's collision shape, bodies removed and recreated per run (not resetSimulation), and
-an early stop once the outcome is settled: after the force period (or under a force too weak to slide
-the bottom block, see PhysicsParams.holding_force), every block at rest; or, at any
-time, the top block clearly fallen and every block either moved or at rest (then neither the fall nor
-the graded response changes; benchmarks/bench_physics.py measures the agreement with full runs). Solver settings are Bullet's
-defaults: fewer iterations change outcomes.
+Speed (benchmarks/bench_physics.py): one pybullet client per process holding the ground and the
+cube's collision shape, bodies removed and recreated per run (not resetSimulation), and an early stop
+once the outcome is settled: after the force period (or under a force too weak to slide the bottom
+block, see PhysicsParams.holding_force), every block at rest; or, at any time, the top block clearly
+fallen and every block either moved or at rest (then neither the fall nor the graded response
+changes). These two levers change no outcome (measured against full runs from a fresh world).
+Maximal coordinates (Bullet's rigid bodies, the model of the paper's ODE) halve the cost of a step;
+they agree with pybullet's default multibodies unforced and under weak forces, but not run for run
+under forces that shove the tower around (the benchmark reports both; physics.maximal_coordinates
+chooses). Solver settings are Bullet's defaults: fewer iterations change outcomes.
 
 Plain numpy in, numpy out: no Ray, MLflow or config imports (tasks/physics.py builds the params).
 """
@@ -51,6 +54,7 @@ class PhysicsParams:
     block_size: float = 1.0
     density: float = 500.0
     early_stop: bool = True
+    maximal_coordinates: bool = True  # btRigidBody (as ODE, the paper's engine); False: btMultiBody, pybullet's default
 
     def __post_init__(self):
         for name in ("dt", "duration", "force_hz", "block_size", "density"):
@@ -146,7 +150,7 @@ class _World:
         f, r = _per_body(params.friction), _per_body(params.restitution)
         self.bodies = []
         for p in xyz:
-            b = pb.createMultiBody(mass, shape, basePosition=p.tolist(), useMaximalCoordinates=True,
+            b = pb.createMultiBody(mass, shape, basePosition=p.tolist(), useMaximalCoordinates=params.maximal_coordinates,
                                    physicsClientId=c)
             pb.changeDynamics(b, -1, lateralFriction=f, restitution=r, physicsClientId=c)
             self.bodies.append(b)
@@ -187,6 +191,7 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
     top_z0, half = start[-1, 2], params.block_size / 2
 
     rest_checks = 0
+    holding = params.holding_force()
     for k in range(n_steps):
         if k < n_force and force > 0:
             a = angles[min(_direction_index(k, params), len(angles) - 1)]
@@ -200,11 +205,13 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
         done = k + 1
         if not params.early_stop or done % CHECK_EVERY or done >= n_steps:
             continue
-        fallen, all_moved, unmoved_at_rest, all_at_rest = _state(c, bodies, start, top_z0, params)
+        pushed = done < n_force and force > holding
+        fallen, all_moved, slow = _state(c, bodies, start, top_z0, params, pushed)
         if fallen and all_moved:
             break  # decided whatever the force still does: blocks do not climb back
-        pushed = done < n_force and force > params.holding_force()
-        quiet = (fallen and unmoved_at_rest) or (all_at_rest and not pushed)
+        # quiet: fallen, and every block not moved is at rest; or, with no force able to slide the
+        # bottom block, every block at rest
+        quiet = slow is not None and ((fallen and all(s or m for s, m in slow)) or (not pushed and all(s for s, _ in slow)))
         rest_checks = rest_checks + 1 if quiet else 0
         if rest_checks >= REST_CHECKS:
             break
@@ -215,19 +222,25 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
     return bool(fell), float(moved.mean())
 
 
-def _state(c: int, bodies: list[int], start: np.ndarray, top_z0: float, params: PhysicsParams):
-    """(fallen, all_moved, unmoved_at_rest, all_at_rest): the top block has clearly fallen (dropped by
-    more than twice the threshold); every block has moved; every block not yet moved is slower than
-    REST_SPEED; every block is."""
-    pos = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in bodies])
-    moved = np.linalg.norm(pos - start, axis=1) > params.move_threshold
-    fallen = top_z0 - pos[-1, 2] > 2 * params.fall_threshold
+def _state(c: int, bodies: list[int], start: np.ndarray, top_z0: float, params: PhysicsParams, pushed: bool):
+    """(fallen, all_moved, slow): the top block has clearly fallen (dropped by more than twice the
+    threshold); every block has moved; and per block (slower than REST_SPEED, moved). `slow` is None,
+    and the velocities are not read, while a sliding force acts on a tower that has not fallen: no
+    rest can stop the run then. Plain Python on a few floats: numpy's per-call cost was most of a
+    check, and a check every two steps cost as much as the step itself (measured)."""
+    thr2 = params.move_threshold ** 2
+    moved = []
+    for b, (x0, y0, z0) in zip(bodies, start.tolist()):
+        (x, y, z), _ = pb.getBasePositionAndOrientation(b, physicsClientId=c)
+        moved.append((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2 > thr2)
+    fallen = top_z0 - z > 2 * params.fall_threshold  # z: the top block's
+    if pushed and not fallen:
+        return fallen, all(moved), None
     slow = []
-    for b in bodies:
+    for b, m in zip(bodies, moved):
         v, w = pb.getBaseVelocity(b, physicsClientId=c)
-        slow.append(max(abs(v[0]), abs(v[1]), abs(v[2]), abs(w[0]), abs(w[1]), abs(w[2])) < REST_SPEED)
-    slow = np.array(slow)
-    return bool(fallen), bool(moved.all()), bool(np.all(slow | moved)), bool(slow.all())
+        slow.append((max(abs(v[0]), abs(v[1]), abs(v[2]), abs(w[0]), abs(w[1]), abs(w[2])) < REST_SPEED, m))
+    return fallen, all(moved), slow
 
 
 def _check_towers(towers) -> list[tuple[np.ndarray, np.ndarray]]:

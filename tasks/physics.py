@@ -39,7 +39,8 @@ def physics_params(cfg: Config, force_scale: float | None = None) -> PhysicsPara
         force_duration=p.force_duration, force_hz=p.force_hz,
         force_scale=p.force_scale if force_scale is None else float(force_scale),
         force_per_block=p.force_per_block, fall_threshold=p.fall_threshold, move_threshold=p.move_threshold,
-        block_size=w.block_size, density=w.density, early_stop=p.early_stop)
+        block_size=w.block_size, density=w.density, early_stop=p.early_stop,
+        maximal_coordinates=p.maximal_coordinates)
 
 
 def simulate_chunk(scenes, cells, n_runs: int, seed: int, params: PhysicsParams, model: str) -> pa.Table:
