@@ -134,7 +134,9 @@ def ray_scaling(towers, sigma, newtons, p, n_chunks=8):
     walls = {}
     for workers, cpus in ((1, 2), (2, 1)):
         task = ray.remote(num_cpus=cpus)(_chunk)
-        ray.get([task.remote(towers[:2], sigma, newtons, p, 0) for _ in range(2)])  # warm the workers
+        # warm the workers: tasks long enough to overlap, so the second worker process is started (and has
+        # imported pybullet) before the clock starts, not inside the timed run
+        ray.get([task.remote(towers[:40], sigma, newtons, p, 0) for _ in range(2)])
         t = time.perf_counter()
         ray.get([task.remote(ch, sigma, newtons, p, a) for ch, a in chunks])
         walls[workers] = time.perf_counter() - t

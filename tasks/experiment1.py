@@ -31,13 +31,15 @@ def force_scales(cfg: Config) -> dict[str, float]:
     return {"literal": 1.0, "calibrated": cfg.physics.force_scale}
 
 
-def perceptions(cfg: Config, geometry: pa.Table, progress: bool) -> dict[str, tuple[list, str]]:
-    """model -> (scenes [(scene_id, towers)], digest of what the towers came from)."""
+def perceptions(cfg: Config, geometry: pa.Table, progress: bool, vision: dict) -> dict[str, tuple[list, str]]:
+    """model -> (scenes [(scene_id, towers)], digest of what the towers came from). With the full IPE,
+    `vision` gets how well the posterior recovers the true towers (tasks.vision.vision_accuracy)."""
     data = dataset_fingerprint(cfg, DATASET)
     out = {"ipe_perfect": (perfect_scenes(geometry), data)}
     if "ipe" in cfg.grid.models:
-        from tasks.vision import physics_scenes, run_vision, vision_dir  # once per scene, shared by all cells
+        from tasks.vision import physics_scenes, run_vision, vision_accuracy, vision_dir  # once per scene
         samples, per_scene = run_vision(cfg, DATASET)
+        vision.update(vision_accuracy(samples, geometry))
         failed = [r for r in per_scene.to_pylist() if r["status"] != "ok"]
         if failed:
             print(f"vision: {len(failed)} scene(s) could not be read and are left out of the full IPE: "
@@ -56,8 +58,11 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     timings["stimuli_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    models = perceptions(cfg, geometry, progress)
+    vision = {}
+    models = perceptions(cfg, geometry, progress, vision)
     timings["vision_s"] = time.perf_counter() - t
+    if vision:
+        run.log_metrics({f"vision_{k}": v for k, v in vision.items()})
     human, human_path = human_fall_proportions(cfg)
     published = published_table1()
 
@@ -83,7 +88,7 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     results_digest = hashlib.sha256(json.dumps(
         {f"{m}/{l}": rows for (m, l), rows in grids.items()}, sort_keys=True, default=str).encode()).hexdigest()[:16]
     folder = Path(cfg.data_root) / "reports" / "grid_sweep" / cfg.digest()
-    files = write_report(cfg, folder, grids, predictions, human_path if human is not None else None)
+    files = write_report(cfg, folder, grids, predictions, human_path if human is not None else None, vision)
     for (model, label), rows in grids.items():
         for r in rows:
             params = {"model": model, "force": label, "force_scale": force_scales(cfg)[label],
@@ -94,11 +99,12 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     for f in files.values():
         run.log_artifact(f, "report")
     return {"grids": grids, "files": files, "results_digest": results_digest, "timings": timings,
-            "predictions": predictions, "stable": stable,
+            "predictions": predictions, "stable": stable, "vision": vision,
             "human": str(human_path) if human is not None else None, "folder": folder}
 
 
-def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, human_path) -> dict[str, Path]:
+def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, human_path,
+                 vision: dict | None = None) -> dict[str, Path]:
     published = published_table1()
     calibrated = cfg.physics.force_scale
     all_rows = [{"model": m, "force": l, **r} for (m, l), rows in grids.items() for r in rows]
@@ -107,6 +113,10 @@ def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, 
           f"Accuracy in %; each cell reads `ours (paper, ours - paper)`. Force: literal = phi in Newtons; "
           f"calibrated = phi x {calibrated:g} N (physics.force_scale, fitted to Table 1 only by flows/calibrate.py).",
           ""]
+    if vision:
+        md += [f"Bayesian vision on these {vision['scenes']} scenes: number of blocks right in "
+               f"{100 * vision['n_blocks_right']:.1f}%; horizontal error of each block's posterior mean: median "
+               f"{100 * vision['median_error_m']:.1f} cm, 90th percentile {100 * vision['p90_error_m']:.1f} cm.", ""]
     for (model, label), rows in grids.items():
         name = {"ipe": "full IPE (Bayesian vision)", "ipe_perfect": "perfect-perception IPE (true geometry)"}[model]
         md.append(grid_markdown(rows, "acc_all", f"{name}, {label} force: accuracy, all towers", published))

@@ -172,6 +172,14 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
              "The IPE infers the number of blocks (2 to 6) and its force is phi x force_scale x n/4 "
              "(physics.force_per_block).", "Nothing here was fitted: only the force scale was, on Table 1."]
     notes += [f"not run: {k}: {v}" for k, v in missing.items()]
+    if "ipe" in cfg.grid.models:  # how well the vision counted and placed the blocks (its runs are cached)
+        from tasks.physics import test_geometry
+        from tasks.vision import run_vision, vision_accuracy
+        for name in TRANSFER_SETS:
+            v = vision_accuracy(run_vision(cfg, name, progress=False)[0], test_geometry(cfg, name))
+            run.log_metrics({f"vision_{name}_{k}": x for k, x in v.items()})
+            notes.append(f"Bayesian vision, {name}: number of blocks right in {100 * v['n_blocks_right']:.1f}% of "
+                         f"{v['scenes']} scenes; median horizontal error {100 * v['median_error_m']:.1f} cm.")
     cols = (*TRANSFER_SETS, "avg")
     md = _markdown("Experiment 4: transfer (Table 3, accuracy %)", rows, cols, ["3", "4", "5", "avg"], pub, notes)
     files = {"md": store.write_text(md, folder / "table3.md"), "csv": store.write_text(rows_csv(rows), folder / "table3.csv"),

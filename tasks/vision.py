@@ -197,3 +197,31 @@ def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, 
         out.append((sid, [towers[i] for i in pick]))
     return out
 
+
+
+def vision_accuracy(samples: pa.Table, truth: pa.Table) -> dict:
+    """How well the posterior recovers the true towers (truth: scene_id, n_blocks, block_x, block_y).
+
+    n_blocks_right: share of scenes whose most frequent sampled number of blocks is the true one.
+    median_error_m, p90_error_m: horizontal distance between each block's posterior mean (over the
+    samples with the true number of blocks) and its true position, over every block above the bottom
+    one (which the model fixes at the origin) of every scene that has such samples."""
+    d = samples.select(["scene_id", "n_blocks", "block_x", "block_y"]).to_pydict()
+    by_scene: dict = {}
+    for sid, k, bx, by in zip(d["scene_id"], d["n_blocks"], d["block_x"], d["block_y"]):
+        by_scene.setdefault(sid, []).append((k, bx, by))
+    t = truth.select(["scene_id", "n_blocks", "block_x", "block_y"]).to_pydict()
+    errors, right, scenes = [], 0, 0
+    for sid, n, tx, ty in zip(t["scene_id"], t["n_blocks"], t["block_x"], t["block_y"]):
+        if sid not in by_scene:
+            continue
+        scenes += 1
+        ks = [k for k, _, _ in by_scene[sid]]
+        right += int(np.bincount(ks).argmax() == n)
+        same = np.array([(bx, by) for k, bx, by in by_scene[sid] if k == n], float)  # (S, 2, n)
+        if len(same) and n > 1:
+            mean = same.mean(0)
+            errors.extend(np.hypot(mean[0, 1:] - np.asarray(tx)[1:], mean[1, 1:] - np.asarray(ty)[1:]).tolist())
+    return {"scenes": scenes, "n_blocks_right": right / scenes if scenes else float("nan"),
+            "median_error_m": float(np.median(errors)) if errors else float("nan"),
+            "p90_error_m": float(np.percentile(errors, 90)) if errors else float("nan")}

@@ -19,3 +19,23 @@ def test_chunks_resume_and_give_the_same_posterior(tmp_path, ray_session):
     samples2, scenes2 = run_vision(cfg, "test", progress=False)
     assert {p: p.stat().st_mtime_ns for p in kept} == kept  # only the missing chunk ran again
     assert samples2.equals(samples) and scenes2.equals(scenes)
+
+
+def test_vision_accuracy_scores_counts_and_posterior_means():
+    """Two scenes: one recovered with 2 cm and 4 cm errors on its upper blocks; one whose posterior
+    mostly has a block too many (counted wrong; its few right-count samples still give its errors)."""
+    import pyarrow as pa
+    import pytest
+
+    from tasks.vision import vision_accuracy
+
+    truth = pa.table({"scene_id": ["a", "b"], "n_blocks": [3, 2],
+                      "block_x": [[0.0, 0.1, 0.2], [0.0, 0.3]], "block_y": [[0.0, 0.0, 0.0], [0.0, 0.0]]})
+    samples = pa.table({
+        "scene_id": ["a", "a", "b", "b", "b"], "n_blocks": [3, 3, 3, 3, 2],
+        "block_x": [[0, 0.11, 0.23], [0, 0.13, 0.25], [0, 0.3, 0.3], [0, 0.3, 0.3], [0, 0.3]],
+        "block_y": [[0, 0, 0]] * 4 + [[0, 0.1]]})
+    v = vision_accuracy(samples, truth)
+    assert v["scenes"] == 2 and v["n_blocks_right"] == 0.5
+    # errors: scene a 0.02 and 0.04 (x), scene b 0.1 (y): median 0.04
+    assert v["median_error_m"] == pytest.approx(0.04)
