@@ -108,6 +108,9 @@ class GridConf:
     chosen_phi: float = _f(40.0, "the paper's chosen phi for Experiments 2-4", min=0.0)
     models: tuple = _f(("ipe", "ipe_perfect"), "IPE variants swept: ipe = Bayesian vision, ipe_perfect = true geometry",
                        choices=("ipe", "ipe_perfect"))
+    forces: tuple = _f(("literal", "calibrated"), "readings of phi swept: literal = Newtons, calibrated = "
+                       "x physics.force_scale (each reading is a whole grid of simulations)",
+                       choices=("literal", "calibrated"))
 
 
 @dataclass(frozen=True)
@@ -324,6 +327,9 @@ def _validate(cfg: Config) -> Config:
         raise ConfigError("stimuli.n_test and stimuli.n_transfer must be even (test sets are exactly balanced)")
     if not cfg.grid.sigma or not cfg.grid.phi:
         raise ConfigError("grid.sigma and grid.phi need at least one value each")
+    if not cfg.grid.models or not cfg.grid.forces:
+        raise ConfigError("grid.models (ipe, ipe_perfect) and grid.forces (literal, calibrated) need at least one "
+                          "value each")
     return cfg
 
 

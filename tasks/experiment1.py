@@ -27,8 +27,9 @@ DATASET = "test"
 
 
 def force_scales(cfg: Config) -> dict[str, float]:
-    """The literal reading (1 N per unit phi) and the calibrated scale (physics.force_scale)."""
-    return {"literal": 1.0, "calibrated": cfg.physics.force_scale}
+    """The readings in grid.forces: literal (1 N per unit phi), calibrated (physics.force_scale)."""
+    scales = {"literal": 1.0, "calibrated": cfg.physics.force_scale}
+    return {label: scales[label] for label in cfg.grid.forces}
 
 
 def perceptions(cfg: Config, geometry: pa.Table, progress: bool, vision: dict) -> dict[str, tuple[list, str]]:

@@ -38,6 +38,8 @@ def test_overrides_dotted_keys_and_lists():
     ("profile=huge", ["profile", "laptop, paper"]),
     ("render.shadows=maybe", ["render.shadows", "true or false"]),
     ("stimuli.n_test=7", ["even"]),
+    ("grid.forces=[newtons]", ["grid.forces[0]", "literal, calibrated"]),
+    ("grid.forces=[]", ["grid.forces", "at least one"]),
     ("n_test", ["key=value"]),
 ])
 def test_bad_values_name_the_key_and_what_is_allowed(arg, words):
