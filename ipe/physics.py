@@ -150,8 +150,8 @@ class _World:
         f, r = _per_body(params.friction), _per_body(params.restitution)
         self.bodies = []
         for p in xyz:
-            b = pb.createMultiBody(mass, shape, basePosition=p.tolist(), useMaximalCoordinates=params.maximal_coordinates,
-                                   physicsClientId=c)
+            b = pb.createMultiBody(mass, shape, basePosition=p.tolist(),
+                                   useMaximalCoordinates=params.maximal_coordinates, physicsClientId=c)
             pb.changeDynamics(b, -1, lateralFriction=f, restitution=r, physicsClientId=c)
             self.bodies.append(b)
         return self.bodies
@@ -211,7 +211,8 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
             break  # decided whatever the force still does: blocks do not climb back
         # quiet: fallen, and every block not moved is at rest; or, with no force able to slide the
         # bottom block, every block at rest
-        quiet = slow is not None and ((fallen and all(s or m for s, m in slow)) or (not pushed and all(s for s, _ in slow)))
+        quiet = slow is not None and ((fallen and all(s or m for s, m in slow))
+                                      or (not pushed and all(s for s, _ in slow)))
         rest_checks = rest_checks + 1 if quiet else 0
         if rest_checks >= REST_CHECKS:
             break

@@ -67,7 +67,7 @@ class TowerRenderer:
             self._labels: OrderedDict = OrderedDict()  # (camera, w, h) -> surface label per pixel
         else:
             for half, centre, _ in self._surfaces:
-                self._box(half, centre, FLOOR_RGBA if centre[2] < 0 else WALL_RGBA)
+                self._box(half, centre, _surface_rgba(centre))
         self._blocks: list[int] = []
         self._shown = 0
 
@@ -97,8 +97,8 @@ class TowerRenderer:
         read from a tiny render of that surface alone, seen head-on from inside the field."""
         proj = pb.computeProjectionMatrixFOV(40.0, 1.0, 0.1, 100.0)
         colours = []
-        for k, (half, centre, normal) in enumerate(((None, None, (0, 0, 1)),) + self._surfaces):
-            body = None if half is None else self._box(half, centre, FLOOR_RGBA if centre[2] < 0 else WALL_RGBA)
+        for half, centre, normal in ((None, None, (0, 0, 1)),) + self._surfaces:
+            body = None if half is None else self._box(half, centre, _surface_rgba(centre))
             at = np.array(centre if centre is not None else (0.0, 0.0, 0.0))
             eye = at + 2.0 * np.asarray(normal, float)
             up = (0, 1, 0) if normal[2] else (0, 0, 1)
@@ -107,7 +107,7 @@ class TowerRenderer:
             colours.append(rgba.reshape(9, 9, 4)[4, 4, :3])
             if body is not None:
                 pb.removeBody(body, physicsClientId=self.client)
-        if half is not None and any((colours[0] == c).all() for c in colours[1:]):
+        if any((colours[0] == c).all() for c in colours[1:]):
             raise RuntimeError("a field surface rendered in the background colour: check the light")
         return np.array(colours, np.uint8)
 
@@ -156,23 +156,34 @@ class TowerRenderer:
         return rgb, np.isin(seg, self._blocks[: len(block_x)])
 
 
+def _surface_rgba(centre) -> tuple:
+    return FLOOR_RGBA if centre[2] < 0 else WALL_RGBA  # the floor is the one box below the ground
+
+
 def field_labels(cam: Camera, width: int, height: int, walls: bool = True, tile: int = 8) -> np.ndarray:
     """(height, width) uint8: 0 where a pixel's line of sight leaves the field into the sky, 1 where it
     meets the floor, 2..5 the walls at x = -15, x = +15, y = -15, y = +15.
 
-    Each label's region of the image is convex (the rays through one convex face of the field's box),
-    so a tile whose four corner pixels share a label is that label throughout: only tiles on an edge
-    are cast pixel by pixel, a tenth of the image, which is what makes painting cheaper than drawing."""
+    Each label's region of the image is convex (the rays through one convex face of the field's box,
+    the sky's face being its open top), so a tile whose four corner pixels share a label is that label
+    throughout: only tiles on an edge are cast pixel by pixel, a tenth of the image, which is what
+    makes painting cheaper than drawing. Without walls, their regions are sky; they are still told
+    apart while tiling, since the sky alone (all but the floor) is not convex."""
     eye = cam.eye
     if not (abs(eye[0]) < FIELD_HALF and abs(eye[1]) < FIELD_HALF and 0 < eye[2]):
         raise ValueError(f"camera: the painted field needs the eye inside the field, got {eye.round(2).tolist()}")
+    labels = _tiled_labels(cam, width, height, tile)
+    return labels if walls else np.where(labels >= 2, 0, labels).astype(np.uint8)
+
+
+def _tiled_labels(cam: Camera, width: int, height: int, tile: int) -> np.ndarray:
     if width % tile or height % tile:
-        return _cast(cam, np.arange(width)[None, :], np.arange(height)[:, None], width, height, walls)
+        return _cast(cam, np.arange(width)[None, :], np.arange(height)[:, None], width, height)
     ny, nx = height // tile, width // tile
     ends = np.array([0, tile - 1])
     corner_rows = (np.arange(ny)[:, None] * tile + ends).ravel()  # first and last row of each tile row
     corner_cols = (np.arange(nx)[:, None] * tile + ends).ravel()
-    corners = _cast(cam, corner_cols[None, :], corner_rows[:, None], width, height, walls).reshape(ny, 2, nx, 2)
+    corners = _cast(cam, corner_cols[None, :], corner_rows[:, None], width, height).reshape(ny, 2, nx, 2)
     first = corners[:, 0, :, 0]
     mixed = (corners != first[:, None, :, None]).any(axis=(1, 3))
     labels = np.repeat(np.repeat(first, tile, axis=0), tile, axis=1)
@@ -181,11 +192,11 @@ def field_labels(cam: Camera, width: int, height: int, walls: bool = True, tile:
         offs = np.arange(tile)
         rows = (ti[:, None] * tile + offs)[:, :, None]  # (k, tile, 1)
         cols = (tj[:, None] * tile + offs)[:, None, :]  # (k, 1, tile)
-        labels.reshape(ny, tile, nx, tile)[ti, :, tj, :] = _cast(cam, cols, rows, width, height, walls)
+        labels.reshape(ny, tile, nx, tile)[ti, :, tj, :] = _cast(cam, cols, rows, width, height)
     return labels
 
 
-def _cast(cam: Camera, col, row, width: int, height: int, walls: bool) -> np.ndarray:
+def _cast(cam: Camera, col, row, width: int, height: int) -> np.ndarray:
     """Labels (see field_labels) of the pixels at integer positions (col, row), broadcast together."""
     eye = cam.eye
     t = np.tan(np.radians(cam.fov_deg) / 2)
@@ -198,11 +209,8 @@ def _cast(cam: Camera, col, row, width: int, height: int, walls: bool) -> np.nda
         tx = (np.copysign(np.float32(FIELD_HALF), dx) - np.float32(eye[0])) / dx
         ty = (np.copysign(np.float32(FIELD_HALF), dy) - np.float32(eye[1])) / dy
         z_exit = np.float32(eye[2]) + np.minimum(tx, ty) * dz  # height there: below 0, the floor came first
-    labels = (z_exit <= 0).astype(np.uint8)
-    if walls:
-        wall_id = np.where(tx <= ty, 2 + (dx > 0), 4 + (dy > 0)).astype(np.uint8)
-        labels += wall_id * ((z_exit > 0) & (z_exit <= WALL_HEIGHT))
-    return labels
+    wall_id = np.where(tx <= ty, 2 + (dx > 0), 4 + (dy > 0)).astype(np.uint8)
+    return (z_exit <= 0).astype(np.uint8) + wall_id * ((z_exit > 0) & (z_exit <= WALL_HEIGHT))
 
 
 def _rgb(rgba, width: int, height: int) -> np.ndarray:
