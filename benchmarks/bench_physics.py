@@ -125,24 +125,26 @@ def _chunk(towers, sigma, newtons, p, offset, runs=4):
     return time.perf_counter() - t
 
 
-def ray_scaling(towers, sigma, newtons, p, n_chunks=8):
+def ray_scaling(towers, sigma, newtons, p, n_chunks=8, repeats=3):
     """Same chunks (4 runs per tower: seconds of work each, as in the sweep) run with tasks needing 2 CPUs
-    (one at a time) and 1 CPU (two at a time)."""
+    (one at a time) and 1 CPU (two at a time); the two alternate `repeats` times and each keeps its best,
+    since this host's speed drifts by tens of percent from minute to minute."""
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     size = math.ceil(len(towers) / n_chunks)
     chunks = [(towers[a:a + size], a) for a in range(0, len(towers), size)]
-    walls = {}
-    for workers, cpus in ((1, 2), (2, 1)):
-        task = ray.remote(num_cpus=cpus)(_chunk)
-        # warm the workers: tasks long enough to overlap, so the second worker process is started (and has
-        # imported pybullet) before the clock starts, not inside the timed run
-        ray.get([task.remote(towers[:40], sigma, newtons, p, 0) for _ in range(2)])
-        t = time.perf_counter()
-        ray.get([task.remote(ch, sigma, newtons, p, a) for ch, a in chunks])
-        walls[workers] = time.perf_counter() - t
-        print(f"  {workers} worker(s): {walls[workers]:.2f} s for {len(towers)} simulations", flush=True)
+    tasks = {1: ray.remote(num_cpus=2)(_chunk), 2: ray.remote(num_cpus=1)(_chunk)}
+    # warm the workers: tasks long enough to overlap, so the second worker process is started (and has
+    # imported pybullet) before the clock starts, not inside a timed run
+    ray.get([tasks[2].remote(towers[:40], sigma, newtons, p, 0) for _ in range(2)])
+    walls = {1: [], 2: []}
+    for _ in range(repeats):
+        for workers, task in tasks.items():
+            t = time.perf_counter()
+            ray.get([task.remote(ch, sigma, newtons, p, a) for ch, a in chunks])
+            walls[workers].append(time.perf_counter() - t)
+            print(f"  {workers} worker(s): {walls[workers][-1]:.2f} s for {len(towers)} x 4 simulations", flush=True)
     ray.shutdown()
-    return walls
+    return {k: min(v) for k, v in walls.items()}
 
 
 def default_scale() -> float:
