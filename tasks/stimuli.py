@@ -56,8 +56,9 @@ def dataset_dir(cfg: Config, name: str) -> Path:
 
 def dataset_digest(cfg: Config, spec: DatasetSpec) -> str:
     """What the pixels of a scene depend on; the number of scenes is left out, so a set can grow."""
-    recipe = {"schema": SCHEMA_VERSION, "renderer": RENDERER_VERSION, "seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
-              "render": dataclasses.asdict(cfg.render), "chunk_size": cfg.stimuli.chunk_size,
+    recipe = {"schema": SCHEMA_VERSION, "renderer": RENDERER_VERSION, "seed": cfg.seed,
+              "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render),
+              "chunk_size": cfg.stimuli.chunk_size,
               "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
 
