@@ -33,7 +33,7 @@ def bare_render(renderer, scenes, cfg) -> float:
     t0 = time.perf_counter()
     for s, (view, proj) in zip(scenes, mats):
         renderer.place_tower(s["block_x"], s["block_y"])
-        renderer._camera_image(view, proj, size, size, pb.ER_NO_SEGMENTATION_MASK)
+        renderer.camera_image(view, proj, size, size, pb.ER_NO_SEGMENTATION_MASK)
     return time.perf_counter() - t0
 
 

@@ -87,7 +87,8 @@ class TowerRenderer:
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=c)
         return pb.createMultiBody(0, -1, vis, basePosition=pos, physicsClientId=c)
 
-    def _camera_image(self, view, proj, width, height, flags):
+    def camera_image(self, view, proj, width, height, flags):
+        """pybullet's getCameraImage on this world, with the stimuli's light and renderer."""
         return pb.getCameraImage(width, height, view, proj, lightDirection=LIGHT_POSITION,
                                  lightDistance=LIGHT_POSITION[2], shadow=int(self.shadows),
                                  renderer=pb.ER_TINY_RENDERER, flags=flags, physicsClientId=self.client)
@@ -103,7 +104,7 @@ class TowerRenderer:
             eye = at + 2.0 * np.asarray(normal, float)
             up = (0, 1, 0) if normal[2] else (0, 0, 1)
             view = pb.computeViewMatrix(eye.tolist(), at.tolist(), up)
-            rgba = np.asarray(self._camera_image(view, proj, 9, 9, pb.ER_NO_SEGMENTATION_MASK)[2], np.uint8)
+            rgba = np.asarray(self.camera_image(view, proj, 9, 9, pb.ER_NO_SEGMENTATION_MASK)[2], np.uint8)
             colours.append(rgba.reshape(9, 9, 4)[4, 4, :3])
             if body is not None:
                 pb.removeBody(body, physicsClientId=self.client)
@@ -143,9 +144,9 @@ class TowerRenderer:
         self.place_tower(block_x, block_y)
         view, proj = cam.pybullet_matrices()
         flags = 0 if segmentation else pb.ER_NO_SEGMENTATION_MASK
-        _, _, rgba, depth, seg = self._camera_image(view, proj, width, height, flags)
+        _, _, rgba, depth, seg = self.camera_image(view, proj, width, height, flags)
         if self.painted:  # on whole RGBA pixels as uint32: a third of the work of per-channel indexing
-            rgba = np.array(rgba, np.uint8).reshape(-1)
+            rgba = np.asarray(rgba, np.uint8).reshape(-1)  # pybullet returns a fresh, writable array
             pixels = rgba.view(np.uint32)
             background = np.asarray(depth, np.float32).reshape(-1) > BACKGROUND_DEPTH
             np.copyto(pixels, self._palette32[self._field_labels(cam, width, height).reshape(-1)], where=background)

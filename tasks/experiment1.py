@@ -32,21 +32,21 @@ def force_scales(cfg: Config) -> dict[str, float]:
     return {label: scales[label] for label in cfg.grid.forces}
 
 
-def perceptions(cfg: Config, geometry: pa.Table, progress: bool, vision: dict) -> dict[str, tuple[list, str]]:
-    """model -> (scenes [(scene_id, towers)], digest of what the towers came from). With the full IPE,
-    `vision` gets how well the posterior recovers the true towers (tasks.vision.vision_accuracy)."""
+def perceptions(cfg: Config, geometry: pa.Table, progress: bool) -> tuple[dict, dict]:
+    """(model -> (scenes [(scene_id, towers)], digest of what the towers came from), how well the vision
+    recovered the true towers: tasks.vision.vision_accuracy, empty without the full IPE)."""
     data = dataset_fingerprint(cfg, DATASET)
-    out = {"ipe_perfect": (perfect_scenes(geometry), data)}
+    out, vision = {"ipe_perfect": (perfect_scenes(geometry), data)}, {}
     if "ipe" in cfg.grid.models:
         from tasks.vision import physics_scenes, run_vision, vision_accuracy, vision_dir  # once per scene
         samples, per_scene = run_vision(cfg, DATASET)
-        vision.update(vision_accuracy(samples, geometry))
+        vision = vision_accuracy(samples, per_scene, geometry)
         failed = [r for r in per_scene.to_pylist() if r["status"] != "ok"]
         if failed:
             print(f"vision: {len(failed)} scene(s) could not be read and are left out of the full IPE: "
                   + "; ".join(r["error"] for r in failed[:5]))
         out["ipe"] = (physics_scenes(samples, cfg.physics.n_runs), vision_dir(cfg, DATASET).name)
-    return {m: out[m] for m in cfg.grid.models}
+    return {m: out[m] for m in cfg.grid.models}, vision
 
 
 def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
@@ -59,8 +59,7 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     timings["stimuli_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    vision = {}
-    models = perceptions(cfg, geometry, progress, vision)
+    models, vision = perceptions(cfg, geometry, progress)
     timings["vision_s"] = time.perf_counter() - t
     if vision:
         run.log_metrics({f"vision_{k}": v for k, v in vision.items()})

@@ -176,7 +176,7 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
         from tasks.physics import test_geometry
         from tasks.vision import run_vision, vision_accuracy
         for name in TRANSFER_SETS:
-            v = vision_accuracy(run_vision(cfg, name, progress=False)[0], test_geometry(cfg, name))
+            v = vision_accuracy(*run_vision(cfg, name, progress=False), test_geometry(cfg, name))
             run.log_metrics({f"vision_{name}_{k}": x for k, x in v.items()})
             notes.append(f"Bayesian vision, {name}: number of blocks right in {100 * v['n_blocks_right']:.1f}% of "
                          f"{v['scenes']} scenes; median horizontal error {100 * v['median_error_m']:.1f} cm.")

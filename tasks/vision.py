@@ -199,10 +199,12 @@ def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, 
 
 
 
-def vision_accuracy(samples: pa.Table, truth: pa.Table) -> dict:
-    """How well the posterior recovers the true towers (truth: scene_id, n_blocks, block_x, block_y).
+def vision_accuracy(samples: pa.Table, per_scene: pa.Table, truth: pa.Table) -> dict:
+    """How well the posterior recovers the true towers: run_vision's (samples, per_scene) against the
+    truth (scene_id, n_blocks, block_x, block_y).
 
-    n_blocks_right: share of scenes whose most frequent sampled number of blocks is the true one.
+    n_blocks_right: share of the inferred scenes whose posterior number of blocks (per_scene's
+    posterior_n_blocks, the most frequent in the samples) is the true one.
     median_error_m, p90_error_m: horizontal distance between each block's posterior mean (over the
     samples with the true number of blocks) and its true position, over every block above the bottom
     one (which the model fixes at the origin) of every scene that has such samples."""
@@ -210,14 +212,14 @@ def vision_accuracy(samples: pa.Table, truth: pa.Table) -> dict:
     by_scene: dict = {}
     for sid, k, bx, by in zip(d["scene_id"], d["n_blocks"], d["block_x"], d["block_y"]):
         by_scene.setdefault(sid, []).append((k, bx, by))
+    inferred = {r["scene_id"]: r["posterior_n_blocks"] for r in per_scene.to_pylist() if r["status"] == "ok"}
     t = truth.select(["scene_id", "n_blocks", "block_x", "block_y"]).to_pydict()
     errors, right, scenes = [], 0, 0
     for sid, n, tx, ty in zip(t["scene_id"], t["n_blocks"], t["block_x"], t["block_y"]):
-        if sid not in by_scene:
+        if sid not in inferred:
             continue
         scenes += 1
-        ks = [k for k, _, _ in by_scene[sid]]
-        right += int(np.bincount(ks).argmax() == n)
+        right += int(inferred[sid] == n)
         same = np.array([(bx, by) for k, bx, by in by_scene[sid] if k == n], float)  # (S, 2, n)
         if len(same) and n > 1:
             mean = same.mean(0)

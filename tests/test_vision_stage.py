@@ -35,7 +35,8 @@ def test_vision_accuracy_scores_counts_and_posterior_means():
         "scene_id": ["a", "a", "b", "b", "b"], "n_blocks": [3, 3, 3, 3, 2],
         "block_x": [[0, 0.11, 0.23], [0, 0.13, 0.25], [0, 0.3, 0.3], [0, 0.3, 0.3], [0, 0.3]],
         "block_y": [[0, 0, 0]] * 4 + [[0, 0.1]]})
-    v = vision_accuracy(samples, truth)
+    per_scene = pa.table({"scene_id": ["a", "b"], "status": ["ok", "ok"], "posterior_n_blocks": [3, 3]})
+    v = vision_accuracy(samples, per_scene, truth)
     assert v["scenes"] == 2 and v["n_blocks_right"] == 0.5
     # errors: scene a 0.02 and 0.04 (x), scene b 0.1 (y): median 0.04
     assert v["median_error_m"] == pytest.approx(0.04)
