@@ -90,6 +90,12 @@ def iter_in_order(source: Source, size: int, batch_size: int, with_ids: bool = F
             yield (x, y, d["scene_id"][a:a + batch_size]) if with_ids else (x, y)
 
 
+def batches_per_worker(n_items: int, batch_size: int, world: int = 1) -> int:
+    """Batches each of `world` data-parallel workers takes in an epoch: SGD steps per epoch."""
+    n = -(-n_items // batch_size)
+    return n // world if world > 1 else n
+
+
 class TrainStream(IterableDataset):
     """Shuffled, optionally mirrored training batches of a Source for one epoch (`set_epoch` picks it).
 
@@ -110,8 +116,7 @@ class TrainStream(IterableDataset):
         self.epoch = epoch
 
     def n_batches(self) -> int:
-        n = -(-len(self.source) // self.batch_size)
-        return n // self.world if self.world > 1 else n
+        return batches_per_worker(len(self.source), self.batch_size, self.world)
 
     def _fill_cache(self):
         xs, ys = [], []

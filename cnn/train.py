@@ -22,6 +22,9 @@ class DivergedError(RuntimeError):
     """The loss became NaN or infinite."""
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
 @dataclass(frozen=True)
 class TrainSpec:
     network: str
@@ -35,6 +38,15 @@ class TrainSpec:
     clip_norm: float   # clip the global gradient norm to this (0 = off)
     augment: bool
     seed_parts: tuple  # stable identifiers of this training: (seed, network, size, subset)
+    lr_schedule: str = "constant"  # after the warmup: "constant", or "cosine" decay to 0 at total_steps
+    total_steps: int = 0           # SGD steps of the whole training (the cosine needs them)
+
+    def __post_init__(self):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"cnn.lr_schedule: {self.lr_schedule!r} is not allowed; choose from "
+                             f"{', '.join(LR_SCHEDULES)}")
+        if self.lr_schedule == "cosine" and self.total_steps < 1:
+            raise ValueError(f"total_steps: the cosine schedule needs the training's steps, got {self.total_steps}")
 
     def as_params(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -55,7 +67,12 @@ def new_optimizer(spec: TrainSpec, model: nn.Module) -> torch.optim.Optimizer:
 
 
 def lr_at(spec: TrainSpec, step: int) -> float:
-    return spec.lr * min(1.0, (step + 1) / spec.warmup_steps) if spec.warmup_steps else spec.lr
+    """spec.lr, times a linear warmup over the first warmup_steps, times (cosine) a half cosine from 1 at step
+    0 to 0 at total_steps: a decaying rate lets SGD settle into the minimum it has found."""
+    lr = spec.lr * min(1.0, (step + 1) / spec.warmup_steps) if spec.warmup_steps else spec.lr
+    if spec.lr_schedule == "cosine":
+        lr *= 0.5 * (1.0 + math.cos(math.pi * min(1.0, step / spec.total_steps)))
+    return lr
 
 
 def train_epoch(spec: TrainSpec, model: nn.Module, opt: torch.optim.Optimizer, batches, epoch: int, step: int,

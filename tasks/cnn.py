@@ -29,7 +29,7 @@ import ray.train
 import ray.train.torch
 import torch
 
-from cnn.data import TrainStream, make_source, shard_sizes, subset_indices
+from cnn.data import TrainStream, batches_per_worker, make_source, shard_sizes, subset_indices
 from cnn.evaluate import accuracy, predict
 from cnn.networks import AlexNet, load_pretrained, read_weights
 from cnn.train import TrainSpec, epochs_for, new_model, new_optimizer, restore, state, train_epoch, unwrap
@@ -102,10 +102,12 @@ def plan(cfg: Config) -> tuple[list[Trial], dict[str, str]]:
 def train_spec(cfg: Config, t: Trial) -> TrainSpec:
     c = cfg.cnn
     lr = {"lenet": c.lr_lenet, "alexnet": c.lr_alexnet, "alexnet_pretrained": c.lr_finetune}[t.network]
+    epochs = epochs_for(t.size, c.batch_size, c.epochs, c.min_steps)
     return TrainSpec(network=t.network, image_size=c.lenet_size if t.network == "lenet" else c.alexnet_size,
                      lr=lr, momentum=c.momentum, weight_decay=c.weight_decay, batch_size=c.batch_size,
-                     epochs=epochs_for(t.size, c.batch_size, c.epochs, c.min_steps), warmup_steps=c.warmup_steps,
-                     clip_norm=c.clip_norm, augment=c.augment, seed_parts=(cfg.seed, t.network, t.size, t.subset))
+                     epochs=epochs, warmup_steps=c.warmup_steps, clip_norm=c.clip_norm, augment=c.augment,
+                     seed_parts=(cfg.seed, t.network, t.size, t.subset), lr_schedule=c.lr_schedule,
+                     total_steps=epochs * batches_per_worker(t.size, c.batch_size, c.num_workers))
 
 
 def use_gpu(cfg: Config) -> bool:

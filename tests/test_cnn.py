@@ -10,7 +10,7 @@ from mlflow.tracking import MlflowClient
 
 from cnn.data import TrainStream, make_source, subset_indices
 from cnn.networks import AlexNet, LeNet, load_pretrained, read_weights
-from cnn.train import TrainSpec, fit
+from cnn.train import TrainSpec, fit, lr_at
 from conf import ConfigError, config_from_argv
 from tasks import cnn as tcnn
 from tasks.stimuli import dataset_files, ensure_datasets
@@ -83,6 +83,20 @@ def test_config_errors_name_the_key(tmp_path):
         cfg_for(tmp_path, "cnn.networks=[resnet]")
     with pytest.raises(ConfigError, match="cnn.lr_alexnet"):
         cfg_for(tmp_path, "cnn.lr_alexnet=0")
+    with pytest.raises(ConfigError, match="cnn.lr_schedule.*constant, cosine"):
+        cfg_for(tmp_path, "cnn.lr_schedule=step")
+
+
+def test_learning_rate_warms_up_then_decays_to_zero_with_the_cosine(tmp_path):
+    cfg = cfg_for(tmp_path, "cnn.num_workers=2", "cnn.epochs=3", "cnn.min_steps=0", "cnn.batch_size=64",
+                  "cnn.warmup_steps=4")
+    spec = tcnn.train_spec(cfg, tcnn.Trial("lenet", 1000, 0))
+    assert spec.lr_schedule == "cosine" and spec.total_steps == 3 * (16 // 2)  # 16 batches, half per worker
+    lrs = [lr_at(spec, k) for k in range(spec.total_steps + 1)]
+    assert lrs[0] < lrs[10] and max(lrs) <= spec.lr and lrs[-1] == 0.0
+    assert all(a >= b for a, b in zip(lrs[spec.warmup_steps:], lrs[spec.warmup_steps + 1:]))
+    flat = TrainSpec(**{**spec.__dict__, "lr_schedule": "constant"})
+    assert lr_at(flat, 10_000) == spec.lr
 
 
 # ------------------------------------------------------------------ data and resuming
