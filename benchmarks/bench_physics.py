@@ -4,7 +4,9 @@ Naive: resetSimulation and recreate everything (ground, shapes, bodies) for ever
 (reduced) coordinates, always the full 200 steps. Fast: ipe/physics.py (maximal coordinates, ground and
 collision shape kept, bodies removed and recreated, early stop); fast_reduced: the same with pybullet's
 default multibodies. All see the same towers, noise and force directions, so their fall outcomes are
-compared run by run.
+compared run by run: the fall outcome against the naive run, and against a fresh-world full run with maximal
+coordinates both the fall and the graded response (the fraction of blocks moved), which isolates what the
+world reuse and the early stop change.
 
     .venv/bin/python benchmarks/bench_physics.py [--towers 500] [--force-scale S] [--out benchmarks/results/physics.json]
 
@@ -38,7 +40,7 @@ PAPER_SIMS = 1000 * 25 * 20  # the paper's grid: 1,000 scenes x 25 cells x 20 ru
 
 
 def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, c: int,
-               maximal: bool = False) -> bool:
+               maximal: bool = False) -> tuple[bool, float]:
     pb.resetSimulation(physicsClientId=c)
     pb.setGravity(0, 0, -p.gravity, physicsClientId=c)
     pb.setTimeStep(p.dt, physicsClientId=c)
@@ -62,8 +64,9 @@ def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.Physic
             pb.applyExternalForce(bodies[0], -1, (force * math.cos(a), force * math.sin(a), 0), at,
                                   pb.WORLD_FRAME, physicsClientId=c)
         pb.stepSimulation(physicsClientId=c)
-    z = pb.getBasePositionAndOrientation(bodies[-1], physicsClientId=c)[0][2]
-    return abs(z - start[-1, 2]) > p.fall_threshold
+    end = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in bodies])
+    moved = np.linalg.norm(end - start, axis=1) > p.move_threshold
+    return bool(abs(end[-1, 2] - start[-1, 2]) > p.fall_threshold), float(moved.mean())
 
 
 def compare(towers, settings, p: ph.PhysicsParams):
@@ -79,17 +82,17 @@ def compare(towers, settings, p: ph.PhysicsParams):
     out = {}
     for label, sigma, newtons in settings:
         t = dict.fromkeys(("naive", "fast", "fast_reduced"), 0.0)
-        same = dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal"), 0)
+        same = dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal", "graded_fast_vs_naive_maximal"), 0)
         rule = dict.fromkeys(("naive", "fast"), 0)
         for i, (bx, by) in enumerate(towers):
             rng = rng_for("bench_physics", i, 0, sigma, newtons)
             noise, angles = ph._run_draws(rng, len(bx), sigma, p)
             start = ph.start_positions(bx + noise[:, 0], by + noise[:, 1], p.block_size)
             t0 = time.perf_counter()
-            a = naive_once(start, angles, newtons, p, c)
+            a, _ = naive_once(start, angles, newtons, p, c)
             t1 = time.perf_counter()
             world.configure(p)
-            b, _ = ph.run_once(world, start, angles, newtons, p)
+            b, b_moved = ph.run_once(world, start, angles, newtons, p)
             t2 = time.perf_counter()
             r, _ = ph.run_once(world, start, angles, newtons, reduced)
             t3 = time.perf_counter()
@@ -98,7 +101,10 @@ def compare(towers, settings, p: ph.PhysicsParams):
             t["fast_reduced"] += t3 - t2
             same["fast"] += a == b
             same["fast_reduced"] += a == r
-            same["fast_vs_naive_maximal"] += b == naive_once(start, angles, newtons, p, c, maximal=True)
+            full, full_moved = naive_once(start, angles, newtons, p, c, maximal=True)
+            same["fast_vs_naive_maximal"] += b == full
+            # the graded response: what the early stop can change (a block at rest hit later by a falling one)
+            same["graded_fast_vs_naive_maximal"] += b_moved == full_moved
             if newtons == 0:  # unforced: who agrees with the centre-of-mass rule
                 unstable = not is_stable(start[:, 0], start[:, 1])
                 rule["naive"] += a == unstable
@@ -112,7 +118,8 @@ def compare(towers, settings, p: ph.PhysicsParams):
         out[label] = row
         print(f"  {label:30s} naive {row['naive_ms']:6.2f} ms | fast {row['fast_ms']:6.2f} ms x{row['speedup']:.2f}, "
               f"same {same['fast']}/{n} (vs naive with maximal coordinates {same['fast_vs_naive_maximal']}/{n}) | "
-              f"fast_reduced {row['fast_reduced_ms']:6.2f} ms x{row['speedup_reduced']:.2f}, same {same['fast_reduced']}/{n}",
+              f"fast_reduced {row['fast_reduced_ms']:6.2f} ms x{row['speedup_reduced']:.2f}, same {same['fast_reduced']}/{n} | "
+              f"moved fraction as the full run {same['graded_fast_vs_naive_maximal']}/{n}",
               flush=True)
     pb.disconnect(c)
     return out
@@ -199,6 +206,7 @@ def main(argv=None):
         "outcome_agreement_unforced_or_weak_force": float(np.mean([v["agreement_fast"] for v in weak])),
         "outcome_agreement_calibrated_force": float(np.mean([v["agreement_fast"] for v in forced])),
         "outcome_agreement_vs_naive_with_maximal_coordinates": mean("agreement_fast_vs_naive_maximal"),
+        "graded_response_agreement_vs_naive_with_maximal_coordinates": mean("agreement_graded_fast_vs_naive_maximal"),
         "fast_reduced_ms_per_sim": reduced_ms, "speedup_reduced": naive_ms / reduced_ms,
         "outcome_agreement_reduced": mean("agreement_fast_reduced"),
         "per_setting": per,
@@ -212,7 +220,8 @@ def main(argv=None):
     print(f"naive {naive_ms:.2f} ms/sim, fast {fast_ms:.2f} ms/sim: x{naive_ms / fast_ms:.2f}; same outcome "
           f"{100 * result['outcome_agreement']:.2f}% (unforced/weak {100 * result['outcome_agreement_unforced_or_weak_force']:.2f}%, "
           f"calibrated force {100 * result['outcome_agreement_calibrated_force']:.2f}%; vs naive with maximal "
-          f"coordinates {100 * result['outcome_agreement_vs_naive_with_maximal_coordinates']:.2f}%); "
+          f"coordinates {100 * result['outcome_agreement_vs_naive_with_maximal_coordinates']:.2f}%, moved fraction "
+          f"{100 * result['graded_response_agreement_vs_naive_with_maximal_coordinates']:.2f}%); "
           f"fast_reduced x{naive_ms / reduced_ms:.2f}, same {100 * result['outcome_agreement_reduced']:.2f}%; "
           f"2 workers x{ratio:.2f}; paper grid on 2 cores ~{result['paper_grid_projected_s_on_2_cores'] / 60:.1f} min "
           f"(reduced {result['paper_grid_projected_s_on_2_cores_reduced'] / 60:.1f} min)", flush=True)

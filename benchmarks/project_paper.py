@@ -5,7 +5,7 @@ per-stage costs the benchmarks measured (benchmarks/results/*.json), for any cho
 
 Stages: the test set's stimuli (1,000 scenes: a 256 px image and three 128 px views each), the Bayesian
 vision (1,000 scenes x 5,000 MH steps), and the physics: per (model, force reading) a grid of 25 cells x
-1,000 scenes x 20 runs. A cell costs its column's ms per simulation as bench_physics measured it (phi = 0;
+1,000 scenes x 20 runs, the phi = 0 column shared by the readings. A cell costs its column's ms per simulation as bench_physics measured it (phi = 0;
 the literal 35-50 N, like its 40 N; the calibrated force, like its phi = 40 x scale), divided by the measured
 two-worker speedup. Writes nothing; prints the table.
 """
@@ -42,14 +42,16 @@ def main(argv=None):
     n_zero = len(cfg.grid.phi) - n_forced
     rows = []
     for model in cfg.grid.models:
+        # the phi = 0 column is the same under every force reading: simulated once per model
+        rows.append((f"physics {model} phi=0", n * runs * n_sigma * n_zero * column_ms["phi0"]))
         for force in cfg.grid.forces:
-            sims_ms = n * runs * n_sigma * (n_zero * column_ms["phi0"] + n_forced * column_ms[force])
-            rows.append((f"physics {model} {force}", sims_ms / 1e3 / ph["ray_2_vs_1_speedup"]))
+            rows.append((f"physics {model} {force} phi>0", n * runs * n_sigma * n_forced * column_ms[force]))
+    rows = [(name, sims_ms / 1e3 / ph["ray_2_vs_1_speedup"]) for name, sims_ms in rows]
     stages = [("stimuli (test set)", stimuli_s), ("vision", vision_s)] + rows
     total = sum(s for _, s in stages)
     for name, s in stages:
-        print(f"{name:34s} {s / 60:7.1f} min")
-    print(f"{'total':34s} {total / 60:7.1f} min  (grid.models={list(cfg.grid.models)}, "
+        print(f"{name:38s} {s / 60:7.1f} min")
+    print(f"{'total':38s} {total / 60:7.1f} min  (grid.models={list(cfg.grid.models)}, "
           f"grid.forces={list(cfg.grid.forces)}; ms/sim {', '.join(f'{k} {v:.2f}' for k, v in column_ms.items())}; "
           f"2 workers x{ph['ray_2_vs_1_speedup']:.2f})")
     return total

@@ -92,7 +92,8 @@ class PhysicsConf:
     fall_threshold: float = _f(0.2, "a run is a fall if the top block's height changed by more than this, m", min=0.0)
     move_threshold: float = _f(0.1, "a block moved if its centre travelled more than this, m (graded response)", min=0.0)
     n_runs: int = _f(20, "noisy simulations per scene and (sigma, phi)", min=1)
-    early_stop: bool = _f(True, "end a run once its outcome is decided (after the force period)")
+    early_stop: bool = _f(True, "end a run once its fall is decided (the graded response may "
+                           "differ from a full run's by a block in a few % of runs)")
     maximal_coordinates: bool = _f(True, "Bullet rigid bodies (like the paper's ODE), 2x cheaper a step; false = "
                                    "pybullet's default multibodies (see benchmarks/results/physics.json)")
     scenes_per_task: int = _f(25, "scenes per Ray task in the sigma x phi sweep (each task runs every cell)",

@@ -11,8 +11,10 @@ Speed (benchmarks/bench_physics.py): one pybullet client per process holding the
 cube's collision shape, bodies removed and recreated per run (not resetSimulation), and an early stop
 once the outcome is settled: after the force period (or under a force too weak to slide the bottom
 block, see PhysicsParams.holding_force), every block at rest; or, at any time, the top block clearly
-fallen and every block either moved or at rest (then neither the fall nor the graded response
-changes). These two levers change no outcome (measured against full runs from a fresh world).
+fallen and every block either moved or at rest. These two levers change no fall outcome (measured
+against full runs from a fresh world). The graded response can differ in a few percent of runs, by a
+block: one at rest when the run stops may be hit later by a falling one (the benchmark measures it;
+physics.early_stop=false runs every step).
 Maximal coordinates (Bullet's rigid bodies, the model of the paper's ODE) halve the cost of a step;
 they agree with pybullet's default multibodies unforced and under weak forces, but not run for run
 under forces that shove the tower around (the benchmark reports both; physics.maximal_coordinates

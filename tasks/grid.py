@@ -1,4 +1,5 @@
-"""Experiment 1's sigma x phi grid as resumable stages: one Parquet file per (model, force scale, cell).
+"""Experiment 1's sigma x phi grid as resumable stages: one Parquet file per (model, force scale, cell);
+the phi = 0 cells, the same under every force scale, are shared (see run_grid).
 
 A cell's file is written (atomically) once every chunk of scenes in it has come back from Ray, under
 a folder named by the digest of everything its numbers depend on. So a rerun of the same config
@@ -37,18 +38,27 @@ def stage_dir(cfg: Config, model: str, force_scale: float, inputs_digest: str) -
 
 def run_grid(cfg: Config, scenes: list, *, model: str, force_scale: float, inputs_digest: str,
              cells: list[tuple[float, float]] | None = None, progress: bool = True) -> pa.Table:
-    """Every cell of the grid for `scenes` [(scene_id, towers)], reusing the cells already on disk."""
+    """Every cell of the grid for `scenes` [(scene_id, towers)], reusing the cells already on disk.
+
+    A phi = 0 cell applies no force, and its draws are seeded by phi, not by the Newtons, so it is the
+    same for every force scale: it lives in the force-free grid's folder (force scale 0), is simulated
+    once for the literal and the calibrated readings (and for every scale flows/calibrate.py tries), and
+    its rows are given this grid's force_scale when read."""
     cells = cells or [(float(s), float(p)) for s in cfg.grid.sigma for p in cfg.grid.phi]
-    folder = stage_dir(cfg, model, force_scale, inputs_digest)
-    store.remove_temporaries(folder)
-    missing = [c for c in cells if not (folder / cell_name(*c)).exists()]
+    folders = {scale: stage_dir(cfg, model, scale, inputs_digest) for scale in {force_scale, 0.0}}
+    where = {c: folders[0.0 if c[1] == 0 else force_scale] for c in cells}
+    for folder in folders.values():
+        store.remove_temporaries(folder)
+    missing = [c for c in cells if not (where[c] / cell_name(*c)).exists()]
     per_task = cfg.physics.scenes_per_task
     chunks = [scenes[a:a + per_task] for a in range(0, len(scenes), per_task)]
-    params = ray.put(physics_params(cfg, force_scale)) if missing else None
+    params = {scale: ray.put(physics_params(cfg, scale)) for scale in {0.0 if c[1] == 0 else force_scale
+                                                                       for c in missing}}
     owner, parts = {}, {c: [] for c in missing}
     for c in missing:
         for chunk in chunks:
-            ref = simulate_chunk_task.remote(chunk, [c], cfg.physics.n_runs, cfg.seed, params, model)
+            ref = simulate_chunk_task.remote(chunk, [c], cfg.physics.n_runs, cfg.seed,
+                                             params[0.0 if c[1] == 0 else force_scale], model)
             owner[ref] = c
     desc = f"{model} fs={force_scale:g}: {len(missing)}/{len(cells)} cells to simulate"
     with tqdm(total=len(owner), desc=desc, unit="task", disable=not progress) as bar:
@@ -60,8 +70,12 @@ def run_grid(cfg: Config, scenes: list, *, model: str, force_scale: float, input
             bar.update(1)
             if len(parts[c]) == len(chunks):
                 table = pa.concat_tables(parts.pop(c)).sort_by("scene_id")
-                store.write_parquet(table, folder / cell_name(*c))
-    return pa.concat_tables([pq.read_table(folder / cell_name(*c), schema=SCHEMA) for c in cells])
+                store.write_parquet(table, where[c] / cell_name(*c))
+    tables = [pq.read_table(where[c] / cell_name(*c), schema=SCHEMA) for c in cells]
+    table = pa.concat_tables(tables)
+    column = SCHEMA.get_field_index("force_scale")
+    return table.set_column(column, SCHEMA.field("force_scale"),
+                            pa.array(np.full(len(table), force_scale, float), pa.float64()))
 
 
 def accuracy(pred_fall, stable) -> dict:

@@ -53,6 +53,14 @@ def test_artifacts_and_child_runs(first_run):
     assert pred.num_rows == 2 * 2 * 4 * 6
     assert set(pred.column("model").to_pylist()) == {"ipe", "ipe_perfect"}
     assert set(pred.column("force_scale").to_pylist()) == {1.0, 350.0}
+    # phi = 0 is simulated once for both readings: the same numbers under either force scale
+    unforced = {}
+    for r in pred.to_pylist():
+        if r["phi"] == 0:
+            unforced.setdefault(r["force_scale"], {})[(r["model"], r["scene_id"], r["sigma"])] = \
+                (r["p_fall"], r["moved_fraction"])
+    assert unforced[1.0] == unforced[350.0] and len(unforced[1.0]) == 2 * 2 * 6
+    assert not any((cells_of(root, cfg, "ipe_perfect", scale) / cell_name(0.0, 0.0)).exists() for scale in (1.0, 350.0))
     p = pred.column("p_fall").to_pylist()
     assert all(0 <= v <= 1 for v in p)
     md = out["files"]["table1_md"].read_text()
@@ -85,7 +93,7 @@ def out_run_id(client, exp):
 def test_same_config_again_reuses_every_stage(first_run):
     root, out = first_run
     cfg = config_from_argv([f"data_root={root}", *TINY])
-    files = [p for m in ("ipe", "ipe_perfect") for s in (1.0, 350.0) for p in cells_of(root, cfg, m, s).iterdir()]
+    files = [p for m in ("ipe", "ipe_perfect") for s in (0.0, 1.0, 350.0) for p in cells_of(root, cfg, m, s).iterdir()]
     before = {p: p.stat().st_mtime_ns for p in files}
     again = grid_sweep.main([f"data_root={root}", *TINY])
     assert {p: p.stat().st_mtime_ns for p in files} == before
@@ -110,7 +118,9 @@ def test_an_added_sigma_computes_only_its_cells(first_run):
              inputs_digest=dataset_fingerprint(cfg, "test"), progress=False)
     after = {p: p.stat().st_mtime_ns for p in folder.iterdir()}
     assert {p: after[p] for p in before} == before
-    assert sorted(p.name for p in set(after) - set(before)) == sorted(cell_name(0.05, phi) for phi in (0.0, 40.0))
+    assert sorted(p.name for p in set(after) - set(before)) == [cell_name(0.05, 40.0)]
+    # the unforced cell is shared by every force scale: it went to the force-free grid's folder
+    assert (cells_of(root, cfg, "ipe_perfect", 0.0) / cell_name(0.05, 0.0)).exists()
 
 
 def test_a_killed_run_resumes_with_identical_results(first_run, tmp_path, ray_session):
@@ -118,16 +128,16 @@ def test_a_killed_run_resumes_with_identical_results(first_run, tmp_path, ray_se
     args = [f"data_root={tmp_path}", *TINY, "grid.models=[ipe_perfect]",
             f"ray.address={ray_session.get_runtime_context().gcs_address}"]
     cfg = config_from_argv(args)
-    folder = cells_of(tmp_path, cfg, "ipe_perfect", 1.0)
+    folders = [cells_of(tmp_path, cfg, "ipe_perfect", scale) for scale in (1.0, 0.0)]  # phi > 0, phi = 0
     proc = subprocess.Popen([sys.executable, "flows/grid_sweep.py", *args], cwd=ROOT, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
-    while time.time() < deadline and not (folder.exists() and any(folder.glob("cell-*.parquet"))):
+    while time.time() < deadline and not any(f.exists() and any(f.glob("cell-*.parquet")) for f in folders):
         assert proc.poll() is None, "the flow ended before it could be killed"
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    done_before = {p.name for p in folder.glob("cell-*.parquet")}
+    done_before = {p for f in folders for p in f.glob("cell-*.parquet")}
     assert 0 < len(done_before) < 4
     resumed = grid_sweep.main(args[:-1])
     ours = pq.read_table(resumed["files"]["predictions"]).to_pylist()

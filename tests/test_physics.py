@@ -147,3 +147,19 @@ def test_perfect_scenes_reads_geometry_columns():
     t = pa.table({"scene_id": ["x"], "block_x": [[0.0, 0.1]], "block_y": [[0.0, 0.0]]})
     ((sid, towers),) = perfect_scenes(t)
     assert sid == "x" and len(towers) == 1 and np.allclose(towers[0][0], [0.0, 0.1])
+
+
+def test_the_early_stop_keeps_every_fall_outcome_of_the_full_run():
+    """World reuse and the early stop against all 200 steps: the same fall in every run (unforced, under a
+    force too weak to slide the tower, and under a shove); the graded response may differ in a few runs
+    (a block at rest hit later by a falling one), so it is held to 90% here and measured in the benchmark."""
+    rng = rng_for(7, "test_physics_early_stop")
+    towers = [sample_tower(rng, 4, 0.29) for _ in range(24)]
+    full = dataclasses.replace(PARAMS, early_stop=False)
+    for sigma, phi in ((0.0, 0.0), (0.1, 40.0), (0.1, 18_000.0)):
+        fast = [simulate_falls([t], sigma, phi, 1, ("early", i), PARAMS) for i, t in enumerate(towers)]
+        slow = [simulate_falls([t], sigma, phi, 1, ("early", i), full) for i, t in enumerate(towers)]
+        assert [f["falls"][0] for f in fast] == [s["falls"][0] for s in slow], (sigma, phi)
+        assert 0 < sum(s["falls"][0] for s in slow) < len(towers)  # both outcomes occur
+        same = np.mean([f["moved_fraction"][0] == s["moved_fraction"][0] for f, s in zip(fast, slow)])
+        assert same >= 0.9, (sigma, phi, same)
