@@ -150,6 +150,8 @@ class _World:
         shape = self.cube(params.block_size)
         mass = params.density * params.block_size ** 3
         f, r = _per_body(params.friction), _per_body(params.restitution)
+        # one createMultiBody per block: batchPositions is 2.5x cheaper a body, but once removed bodies'
+        # ids are reused it returns wrong ids (pybullet 3.2.x, measured), so it is not used
         self.bodies = []
         for p in xyz:
             b = pb.createMultiBody(mass, shape, basePosition=p.tolist(),
@@ -207,14 +209,9 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
         done = k + 1
         if not params.early_stop or done % CHECK_EVERY or done >= n_steps:
             continue
-        pushed = done < n_force and force > holding
-        fallen, all_moved, slow = _state(c, bodies, start, top_z0, params, pushed)
-        if fallen and all_moved:
-            break  # decided whatever the force still does: blocks do not climb back
-        # quiet: fallen, and every block not moved is at rest; or, with no force able to slide the
-        # bottom block, every block at rest
-        quiet = slow is not None and ((fallen and all(s or m for s, m in slow))
-                                      or (not pushed and all(s for s, _ in slow)))
+        decided, quiet = _check(c, bodies, start, top_z0, params, done < n_force and force > holding)
+        if decided:
+            break
         rest_checks = rest_checks + 1 if quiet else 0
         if rest_checks >= REST_CHECKS:
             break
@@ -225,25 +222,31 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
     return bool(fell), float(moved.mean())
 
 
-def _state(c: int, bodies: list[int], start: np.ndarray, top_z0: float, params: PhysicsParams, pushed: bool):
-    """(fallen, all_moved, slow): the top block has clearly fallen (dropped by more than twice the
-    threshold); every block has moved; and per block (slower than REST_SPEED, moved). `slow` is None,
-    and the velocities are not read, while a sliding force acts on a tower that has not fallen: no
-    rest can stop the run then. Plain Python on a few floats: numpy's per-call cost was most of a
-    check, and a check every two steps cost as much as the step itself (measured)."""
+def _check(c: int, bodies: list[int], start: np.ndarray, top_z0: float, params: PhysicsParams,
+           pushed: bool) -> tuple[bool, bool]:
+    """(decided, quiet) after a step. decided: the top block has clearly fallen (dropped by more than twice
+    the threshold) and every block has moved; blocks do not climb back, so neither the fall nor the graded
+    response can change. quiet: fallen, and every block not moved is at rest (slower than REST_SPEED); or,
+    with no force able to slide the bottom block (`pushed` false), every block at rest. Reads only what
+    the answer needs, stopping at the first block that settles it: plain Python on a few floats, since
+    numpy's per-call cost was most of a check, and a check every two steps cost as much as a step."""
+    z = pb.getBasePositionAndOrientation(bodies[-1], physicsClientId=c)[0][2]
+    if not top_z0 - z > 2 * params.fall_threshold:  # not fallen
+        return False, not pushed and all(_at_rest(c, b) for b in bodies)
     thr2 = params.move_threshold ** 2
-    moved = []
+    unmoved = []
     for b, (x0, y0, z0) in zip(bodies, start.tolist()):
         (x, y, z), _ = pb.getBasePositionAndOrientation(b, physicsClientId=c)
-        moved.append((x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2 > thr2)
-    fallen = top_z0 - z > 2 * params.fall_threshold  # z: the top block's
-    if pushed and not fallen:
-        return fallen, all(moved), None
-    slow = []
-    for b, m in zip(bodies, moved):
-        v, w = pb.getBaseVelocity(b, physicsClientId=c)
-        slow.append((max(abs(v[0]), abs(v[1]), abs(v[2]), abs(w[0]), abs(w[1]), abs(w[2])) < REST_SPEED, m))
-    return fallen, all(moved), slow
+        if (x - x0) ** 2 + (y - y0) ** 2 + (z - z0) ** 2 <= thr2:
+            unmoved.append(b)
+    if not unmoved:
+        return True, True
+    return False, all(_at_rest(c, b) for b in unmoved)
+
+
+def _at_rest(c: int, body: int) -> bool:
+    v, w = pb.getBaseVelocity(body, physicsClientId=c)
+    return max(abs(v[0]), abs(v[1]), abs(v[2]), abs(w[0]), abs(w[1]), abs(w[2])) < REST_SPEED
 
 
 def _check_towers(towers) -> list[tuple[np.ndarray, np.ndarray]]:
