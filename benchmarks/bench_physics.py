@@ -132,10 +132,12 @@ def _chunk(towers, sigma, newtons, p, offset, runs=4):
     return time.perf_counter() - t
 
 
-def ray_scaling(towers, sigma, newtons, p, n_chunks=8, repeats=3):
-    """Same chunks (4 runs per tower: seconds of work each, as in the sweep) run with tasks needing 2 CPUs
-    (one at a time) and 1 CPU (two at a time); the two alternate `repeats` times and each keeps its best,
-    since this host's speed drifts by tens of percent from minute to minute."""
+def ray_scaling(towers, sigma, newtons, p, n_chunks=32, repeats=3):
+    """Same chunks (4 runs per tower) run with tasks needing 2 CPUs (one at a time) and 1 CPU (two at a
+    time); the two alternate `repeats` times and each keeps its best, since this host's speed drifts by
+    tens of percent from minute to minute. 32 chunks of ~0.5 s: the sweep streams a thousand tasks a grid,
+    so what matters is the steady state; with 8 chunks (4 rounds, as before) one worker idled while the
+    other finished the last uneven chunk, and that tail was counted against two workers."""
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     size = math.ceil(len(towers) / n_chunks)
     chunks = [(towers[a:a + size], a) for a in range(0, len(towers), size)]

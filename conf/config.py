@@ -152,8 +152,8 @@ class CnnConf:
                             min_exclusive=True)
     momentum: float = _f(0.9, "SGD momentum", min=0.0, max=1.0)
     weight_decay: float = _f(5e-4, "SGD weight decay (L2)", min=0.0)
-    lr_schedule: str = _f("cosine", "learning rate after the warmup: constant, or a half cosine from the lr to 0 "
-                          "over the training", choices=("constant", "cosine"))
+    lr_schedule: str = _f("constant", "learning rate after the warmup: constant (the paper's), or a half cosine "
+                          "from the lr to 0 over the training", choices=("constant", "cosine"))
     warmup_steps: int = _f(500, "linear learning-rate warmup, steps (keeps AlexNet's lr 0.2 from diverging)",
                            min=0)
     clip_norm: float = _f(5.0, "clip the gradient norm to this (0 = off)", min=0.0)

@@ -21,4 +21,5 @@ cnn:
   epochs: 10
   min_steps: 2000
   warmup_steps: 500
+  lr_schedule: cosine   # the rate decays to 0 over a training: a long one settles (README, LeNet at 200k)
   checkpoint_steps: 500

@@ -89,7 +89,7 @@ def test_config_errors_name_the_key(tmp_path):
 
 def test_learning_rate_warms_up_then_decays_to_zero_with_the_cosine(tmp_path):
     cfg = cfg_for(tmp_path, "cnn.num_workers=2", "cnn.epochs=3", "cnn.min_steps=0", "cnn.batch_size=64",
-                  "cnn.warmup_steps=4")
+                  "cnn.warmup_steps=4", "cnn.lr_schedule=cosine")
     spec = tcnn.train_spec(cfg, tcnn.Trial("lenet", 1000, 0))
     assert spec.lr_schedule == "cosine" and spec.total_steps == 3 * (16 // 2)  # 16 batches, half per worker
     lrs = [lr_at(spec, k) for k in range(spec.total_steps + 1)]
