@@ -45,20 +45,21 @@ def run_grid(cfg: Config, scenes: list, *, model: str, force_scale: float, input
     once for the literal and the calibrated readings (and for every scale flows/calibrate.py tries), and
     its rows are given this grid's force_scale when read."""
     cells = cells or [(float(s), float(p)) for s in cfg.grid.sigma for p in cfg.grid.phi]
-    folders = {scale: stage_dir(cfg, model, scale, inputs_digest) for scale in {force_scale, 0.0}}
-    where = {c: folders[0.0 if c[1] == 0 else force_scale] for c in cells}
-    for folder in folders.values():
+
+    def scale_of(cell):  # the unforced cells belong to the force-free grid
+        return 0.0 if cell[1] == 0 else force_scale
+
+    where = {c: stage_dir(cfg, model, scale_of(c), inputs_digest) for c in cells}
+    for folder in set(where.values()):
         store.remove_temporaries(folder)
     missing = [c for c in cells if not (where[c] / cell_name(*c)).exists()]
     per_task = cfg.physics.scenes_per_task
     chunks = [scenes[a:a + per_task] for a in range(0, len(scenes), per_task)]
-    params = {scale: ray.put(physics_params(cfg, scale)) for scale in {0.0 if c[1] == 0 else force_scale
-                                                                       for c in missing}}
+    params = {scale: ray.put(physics_params(cfg, scale)) for scale in {scale_of(c) for c in missing}}
     owner, parts = {}, {c: [] for c in missing}
     for c in missing:
         for chunk in chunks:
-            ref = simulate_chunk_task.remote(chunk, [c], cfg.physics.n_runs, cfg.seed,
-                                             params[0.0 if c[1] == 0 else force_scale], model)
+            ref = simulate_chunk_task.remote(chunk, [c], cfg.physics.n_runs, cfg.seed, params[scale_of(c)], model)
             owner[ref] = c
     desc = f"{model} fs={force_scale:g}: {len(missing)}/{len(cells)} cells to simulate"
     with tqdm(total=len(owner), desc=desc, unit="task", disable=not progress) as bar:
@@ -71,8 +72,7 @@ def run_grid(cfg: Config, scenes: list, *, model: str, force_scale: float, input
             if len(parts[c]) == len(chunks):
                 table = pa.concat_tables(parts.pop(c)).sort_by("scene_id")
                 store.write_parquet(table, where[c] / cell_name(*c))
-    tables = [pq.read_table(where[c] / cell_name(*c), schema=SCHEMA) for c in cells]
-    table = pa.concat_tables(tables)
+    table = pa.concat_tables([pq.read_table(where[c] / cell_name(*c), schema=SCHEMA) for c in cells])
     column = SCHEMA.get_field_index("force_scale")
     return table.set_column(column, SCHEMA.field("force_scale"),
                             pa.array(np.full(len(table), force_scale, float), pa.float64()))
