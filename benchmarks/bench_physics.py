@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import os
 import sys
 import time
@@ -132,28 +133,67 @@ def _chunk(towers, sigma, newtons, p, offset, runs=4):
     return time.perf_counter() - t
 
 
-def ray_scaling(towers, sigma, newtons, p, n_chunks=32, repeats=3):
-    """Same chunks (4 runs per tower) run with tasks needing 2 CPUs (one at a time) and 1 CPU (two at a
-    time); the two alternate `repeats` times and each keeps its best, since this host's speed drifts by
-    tens of percent from minute to minute. 32 chunks of ~0.5 s: the sweep streams a thousand tasks a grid,
-    so what matters is the steady state; with 8 chunks (4 rounds, as before) one worker idled while the
-    other finished the last uneven chunk, and that tail was counted against two workers."""
+def ray_scaling(towers, sigma, newtons, p, n_chunks=32, repeats=5):
+    """Same chunks (4 runs per tower) as 1-CPU Ray tasks on one Ray instance of 2 CPUs, at most one, then
+    two, in flight (the same two warm worker processes serve both). The two alternate `repeats` times;
+    this host's speed swings by tens of percent within a minute, so the figure is the median of the
+    ratios of adjacent pairs, beside the ratio of the best runs. (Before, 2-CPU tasks made the one-worker
+    runs: Ray then started a fresh worker process at every switch of task shape, new PIDs each time, and
+    that start-up was counted against two workers.) 32 chunks of ~0.3 s: the sweep streams a thousand
+    tasks a grid, so what matters is the steady state, not the last round's idle tail; waiting for a
+    task before sending the next costs the one-worker runs about a millisecond a task."""
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     size = math.ceil(len(towers) / n_chunks)
     chunks = [(towers[a:a + size], a) for a in range(0, len(towers), size)]
-    tasks = {1: ray.remote(num_cpus=2)(_chunk), 2: ray.remote(num_cpus=1)(_chunk)}
-    # warm the workers: tasks long enough to overlap, so the second worker process is started (and has
-    # imported pybullet) before the clock starts, not inside a timed run
-    ray.get([tasks[2].remote(towers[:40], sigma, newtons, p, 0) for _ in range(2)])
+    task = ray.remote(num_cpus=1)(_chunk)
+
+    def run(window):
+        pending = []
+        for ch, a in chunks:
+            if len(pending) >= window:
+                _, pending = ray.wait(pending, num_returns=1)
+            pending.append(task.remote(ch, sigma, newtons, p, a))
+        ray.get(pending)
+
+    ray.get([task.remote(towers[:40], sigma, newtons, p, 0) for _ in range(2)])  # start and warm both
     walls = {1: [], 2: []}
     for _ in range(repeats):
-        for workers, task in tasks.items():
+        for workers in walls:
             t = time.perf_counter()
-            ray.get([task.remote(ch, sigma, newtons, p, a) for ch, a in chunks])
+            run(workers)
             walls[workers].append(time.perf_counter() - t)
             print(f"  {workers} worker(s): {walls[workers][-1]:.2f} s for {len(towers)} x 4 simulations", flush=True)
     ray.shutdown()
-    return {k: min(v) for k, v in walls.items()}
+    return walls
+
+
+def scaling(walls) -> dict:
+    pairs = [a / b for a, b in zip(walls[1], walls[2])]
+    return {"median_pair_ratio": float(np.median(pairs)), "best_ratio": min(walls[1]) / min(walls[2]),
+            "pair_ratios": pairs, "walls_s": {str(k): v for k, v in walls.items()}}
+
+
+def _chunks_task(args):
+    return sum(_chunk(*a) for a in args)
+
+
+def process_scaling(towers, sigma, newtons, p, n_chunks=32, repeats=5):
+    """The machine's own ceiling for two workers: the same chunks in one, then two, plain processes (no
+    Ray), warmed and alternated like ray_scaling. Two busy cores of this VM are each slower than one."""
+    size = math.ceil(len(towers) / n_chunks)
+    chunks = [(towers[a:a + size], sigma, newtons, p, a) for a in range(0, len(towers), size)]
+    walls = {1: [], 2: []}
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        pool.map(_chunks_task, [[(towers[:40], sigma, newtons, p, 0)]] * 2, chunksize=1)  # warm both
+        for _ in range(repeats):
+            t = time.perf_counter()
+            pool.apply(_chunks_task, (chunks,))
+            walls[1].append(time.perf_counter() - t)
+            t = time.perf_counter()
+            pool.map(_chunks_task, [[c] for c in chunks], chunksize=1)
+            walls[2].append(time.perf_counter() - t)
+            print(f"  plain processes: 1 {walls[1][-1]:.2f} s, 2 {walls[2][-1]:.2f} s", flush=True)
+    return walls
 
 
 def default_scale() -> float:
@@ -193,7 +233,10 @@ def main(argv=None):
     naive_ms, fast_ms, reduced_ms = mean("naive_ms"), mean("fast_ms"), mean("fast_reduced_ms")
     print("Ray scaling (fast simulation, calibrated force, sigma=0.1):", flush=True)
     walls = ray_scaling(towers, 0.1, 40.0 * scale, p)
-    ratio = walls[1] / walls[2]
+    ray_fig = scaling(walls)
+    ratio = ray_fig["median_pair_ratio"]
+    print("The same without Ray (plain processes):", flush=True)
+    plain = process_scaling(towers, 0.1, 40.0 * scale, p)
     # The paper's grid: one phi=0 column, four forced columns (~phi 40 x scale), mean over both sigmas.
     def grid_ms(key):
         return (np.mean([per[f"sigma={s} phi=0"][key] for s in SIGMAS])
@@ -212,7 +255,7 @@ def main(argv=None):
         "fast_reduced_ms_per_sim": reduced_ms, "speedup_reduced": naive_ms / reduced_ms,
         "outcome_agreement_reduced": mean("agreement_fast_reduced"),
         "per_setting": per,
-        "ray_1_worker_s": walls[1], "ray_2_workers_s": walls[2], "ray_2_vs_1_speedup": ratio,
+        "ray_2_vs_1_speedup": ratio, "ray_scaling": ray_fig, "plain_processes_scaling": scaling(plain),
         "paper_grid_simulations": PAPER_SIMS, "paper_grid_fast_ms_per_sim_one_core": grid_ms("fast_ms"),
         "paper_grid_projected_s_on_2_cores": PAPER_SIMS * grid_ms("fast_ms") / 1e3 / ratio,
         "paper_grid_projected_s_on_2_cores_reduced": PAPER_SIMS * grid_ms("fast_reduced_ms") / 1e3 / ratio,
@@ -225,7 +268,8 @@ def main(argv=None):
           f"coordinates {100 * result['outcome_agreement_vs_naive_with_maximal_coordinates']:.2f}%, moved fraction "
           f"{100 * result['graded_response_agreement_vs_naive_with_maximal_coordinates']:.2f}%); "
           f"fast_reduced x{naive_ms / reduced_ms:.2f}, same {100 * result['outcome_agreement_reduced']:.2f}%; "
-          f"2 workers x{ratio:.2f}; paper grid on 2 cores ~{result['paper_grid_projected_s_on_2_cores'] / 60:.1f} min "
+          f"2 workers x{ratio:.2f} (median of pairs; best runs x{ray_fig['best_ratio']:.2f}; plain processes "
+          f"x{scaling(plain)['median_pair_ratio']:.2f}); paper grid on 2 cores ~{result['paper_grid_projected_s_on_2_cores'] / 60:.1f} min "
           f"(reduced {result['paper_grid_projected_s_on_2_cores_reduced'] / 60:.1f} min)", flush=True)
     write_json(result, Path(a.out))
 
