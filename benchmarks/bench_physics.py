@@ -140,8 +140,9 @@ def ray_scaling(towers, sigma, newtons, p, n_chunks=32, repeats=5):
     ratios of adjacent pairs, beside the ratio of the best runs. (Before, 2-CPU tasks made the one-worker
     runs: Ray then started a fresh worker process at every switch of task shape, new PIDs each time, and
     that start-up was counted against two workers.) 32 chunks of ~0.3 s: the sweep streams a thousand
-    tasks a grid, so what matters is the steady state, not the last round's idle tail; waiting for a
-    task before sending the next costs the one-worker runs about a millisecond a task."""
+    tasks a grid, so what matters is the steady state, not the last round's idle tail. Waiting for a
+    task before sending the next costs the one-worker runs a few ms a task (20 tasks of 60 ms took
+    1.28 s), about 1% of a 0.3 s chunk, which favours two workers by that much."""
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     size = math.ceil(len(towers) / n_chunks)
     chunks = [(towers[a:a + size], a) for a in range(0, len(towers), size)]

@@ -5,9 +5,9 @@ per-stage costs the benchmarks measured (benchmarks/results/*.json), for any cho
 
 Stages: the test set's stimuli (1,000 scenes: a 256 px image and three 128 px views each), the Bayesian
 vision (1,000 scenes x 5,000 MH steps), and the physics: per (model, force reading) a grid of 25 cells x
-1,000 scenes x 20 runs, the phi = 0 column shared by the readings. A cell costs its column's ms per simulation as bench_physics measured it (phi = 0;
-the literal 35-50 N, like its 40 N; the calibrated force, like its phi = 40 x scale), divided by the measured
-two-worker speedup. Writes nothing; prints the table.
+1,000 scenes x 20 runs, the phi = 0 column shared by the readings. A cell costs its column's ms per
+simulation as bench_physics measured it (phi = 0; the literal 35-50 N, like its 40 N; the calibrated force,
+like its phi = 40 x scale), divided by the measured two-worker speedup. Writes nothing; prints the table.
 """
 from __future__ import annotations
 
