@@ -68,7 +68,7 @@ def new_optimizer(spec: TrainSpec, model: nn.Module) -> torch.optim.Optimizer:
 
 def lr_at(spec: TrainSpec, step: int) -> float:
     """spec.lr, times a linear warmup over the first warmup_steps, times (cosine) a half cosine from 1 at step
-    0 to 0 at total_steps: a decaying rate lets SGD settle into the minimum it has found."""
+    0 to 0 at total_steps."""
     lr = spec.lr * min(1.0, (step + 1) / spec.warmup_steps) if spec.warmup_steps else spec.lr
     if spec.lr_schedule == "cosine":
         lr *= 0.5 * (1.0 + math.cos(math.pi * min(1.0, step / spec.total_steps)))

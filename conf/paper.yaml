@@ -21,5 +21,5 @@ cnn:
   epochs: 10
   min_steps: 2000
   warmup_steps: 500
-  lr_schedule: cosine   # the rate decays to 0 over a training: a long one settles (README, LeNet at 200k)
+  lr_schedule: cosine   # the rate decays to 0 over each training (README: LeNet on the 200k pool)
   checkpoint_steps: 500
