@@ -55,19 +55,11 @@ def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.Physic
                                useMaximalCoordinates=maximal, physicsClientId=c)
         pb.changeDynamics(b, -1, lateralFriction=f, restitution=r, physicsClientId=c)
         bodies.append(b)
-    half = p.block_size / 2
     for k in range(p.n_steps):
         if k < p.n_force_steps and force > 0:
-            a = angles[min(ph._direction_index(k, p), len(angles) - 1)]
-            pos, orn = pb.getBasePositionAndOrientation(bodies[0], physicsClientId=c)
-            rot = pb.getMatrixFromQuaternion(orn)
-            at = (pos[0] - rot[2] * half, pos[1] - rot[5] * half, pos[2] - rot[8] * half)
-            pb.applyExternalForce(bodies[0], -1, (force * math.cos(a), force * math.sin(a), 0), at,
-                                  pb.WORLD_FRAME, physicsClientId=c)
+            ph.push(c, bodies[0], k, angles, force, p)  # the same perturbation and outcome rule as the fast run
         pb.stepSimulation(physicsClientId=c)
-    end = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in bodies])
-    moved = np.linalg.norm(end - start, axis=1) > p.move_threshold
-    return bool(abs(end[-1, 2] - start[-1, 2]) > p.fall_threshold), float(moved.mean())
+    return ph.outcome(c, bodies, start, p)
 
 
 def compare(towers, settings, p: ph.PhysicsParams):
@@ -237,7 +229,7 @@ def main(argv=None):
     ray_fig = scaling(walls)
     ratio = ray_fig["median_pair_ratio"]
     print("The same without Ray (plain processes):", flush=True)
-    plain = process_scaling(towers, 0.1, 40.0 * scale, p)
+    plain = scaling(process_scaling(towers, 0.1, 40.0 * scale, p))
     # The paper's grid: one phi=0 column, four forced columns (~phi 40 x scale), mean over both sigmas.
     def grid_ms(key):
         return (np.mean([per[f"sigma={s} phi=0"][key] for s in SIGMAS])
@@ -256,7 +248,7 @@ def main(argv=None):
         "fast_reduced_ms_per_sim": reduced_ms, "speedup_reduced": naive_ms / reduced_ms,
         "outcome_agreement_reduced": mean("agreement_fast_reduced"),
         "per_setting": per,
-        "ray_2_vs_1_speedup": ratio, "ray_scaling": ray_fig, "plain_processes_scaling": scaling(plain),
+        "ray_2_vs_1_speedup": ratio, "ray_scaling": ray_fig, "plain_processes_scaling": plain,
         "paper_grid_simulations": PAPER_SIMS, "paper_grid_fast_ms_per_sim_one_core": grid_ms("fast_ms"),
         "paper_grid_projected_s_on_2_cores": PAPER_SIMS * grid_ms("fast_ms") / 1e3 / ratio,
         "paper_grid_projected_s_on_2_cores_reduced": PAPER_SIMS * grid_ms("fast_reduced_ms") / 1e3 / ratio,
@@ -270,7 +262,7 @@ def main(argv=None):
           f"{100 * result['graded_response_agreement_vs_naive_with_maximal_coordinates']:.2f}%); "
           f"fast_reduced x{naive_ms / reduced_ms:.2f}, same {100 * result['outcome_agreement_reduced']:.2f}%; "
           f"2 workers x{ratio:.2f} (median of pairs; best runs x{ray_fig['best_ratio']:.2f}; plain processes "
-          f"x{scaling(plain)['median_pair_ratio']:.2f}); paper grid on 2 cores ~{result['paper_grid_projected_s_on_2_cores'] / 60:.1f} min "
+          f"x{plain['median_pair_ratio']:.2f}); paper grid on 2 cores ~{result['paper_grid_projected_s_on_2_cores'] / 60:.1f} min "
           f"(reduced {result['paper_grid_projected_s_on_2_cores_reduced'] / 60:.1f} min)", flush=True)
     write_json(result, Path(a.out))
 

@@ -190,21 +190,14 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
     """One simulation from `start` (n, 3). Returns (fell, moved_fraction)."""
     c = world.client
     bodies = world.place(start, params)
-    bottom = bodies[0]
     n_steps, n_force = params.n_steps, params.n_force_steps
-    top_z0, half = start[-1, 2], params.block_size / 2
+    top_z0 = start[-1, 2]
 
     rest_checks = 0
     holding = params.holding_force()
     for k in range(n_steps):
         if k < n_force and force > 0:
-            a = angles[min(_direction_index(k, params), len(angles) - 1)]
-            pos, orn = pb.getBasePositionAndOrientation(bottom, physicsClientId=c)
-            # the centre of the bottom face, where the block is now (it may have slid or tilted)
-            rot = pb.getMatrixFromQuaternion(orn)
-            at = (pos[0] - rot[2] * half, pos[1] - rot[5] * half, pos[2] - rot[8] * half)
-            pb.applyExternalForce(bottom, -1, (force * math.cos(a), force * math.sin(a), 0.0), at,
-                                  pb.WORLD_FRAME, physicsClientId=c)
+            push(c, bodies[0], k, angles, force, params)
         pb.stepSimulation(physicsClientId=c)
         done = k + 1
         if not params.early_stop or done % CHECK_EVERY or done >= n_steps:
@@ -216,8 +209,26 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
         if rest_checks >= REST_CHECKS:
             break
 
+    return outcome(c, bodies, start, params)
+
+
+def push(c: int, bottom: int, step: int, angles: np.ndarray, force: float, params: PhysicsParams):
+    """The perturbation before step `step`: `force` N horizontally, in that 1/force_hz interval's
+    direction, at the centre of the bottom block's bottom face where the block is now (it may have slid
+    or tilted). pybullet clears external forces after every step, so this is called on every step."""
+    a = angles[min(_direction_index(step, params), len(angles) - 1)]
+    pos, orn = pb.getBasePositionAndOrientation(bottom, physicsClientId=c)
+    rot, half = pb.getMatrixFromQuaternion(orn), params.block_size / 2
+    at = (pos[0] - rot[2] * half, pos[1] - rot[5] * half, pos[2] - rot[8] * half)
+    pb.applyExternalForce(bottom, -1, (force * math.cos(a), force * math.sin(a), 0.0), at, pb.WORLD_FRAME,
+                          physicsClientId=c)
+
+
+def outcome(c: int, bodies: list[int], start: np.ndarray, params: PhysicsParams) -> tuple[bool, float]:
+    """(fell, moved_fraction) of a run that ends now: the top block's height changed by more than
+    fall_threshold; the fraction of blocks whose centre travelled more than move_threshold."""
     end = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=c)[0] for b in bodies])
-    fell = abs(end[-1, 2] - top_z0) > params.fall_threshold
+    fell = abs(end[-1, 2] - start[-1, 2]) > params.fall_threshold
     moved = np.linalg.norm(end - start, axis=1) > params.move_threshold
     return bool(fell), float(moved.mean())
 

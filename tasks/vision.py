@@ -198,7 +198,6 @@ def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, 
     return out
 
 
-
 def vision_accuracy(samples: pa.Table, per_scene: pa.Table, truth: pa.Table) -> dict:
     """How well the posterior recovers the true towers: run_vision's (samples, per_scene) against the
     truth (scene_id, n_blocks, block_x, block_y).

@@ -1,6 +1,9 @@
 """The vision stage on real Ray: chunked, written as chunks return, resumed after a kill."""
+import pyarrow as pa
+import pytest
+
 from conf import config_from_argv
-from tasks.vision import run_vision, vision_dir
+from tasks.vision import run_vision, vision_accuracy, vision_dir
 
 ARGS = ["stimuli.n_test=6", "render.image_size=64", "render.view_size=64", "vision.steps=200",
         "vision.burn_in=100", "vision.anneal_steps=50", "vision.thin=10", "vision.scenes_per_task=2"]
@@ -24,11 +27,6 @@ def test_chunks_resume_and_give_the_same_posterior(tmp_path, ray_session):
 def test_vision_accuracy_scores_counts_and_posterior_means():
     """Two scenes: one recovered with 2 cm and 4 cm errors on its upper blocks; one whose posterior
     mostly has a block too many (counted wrong; its few right-count samples still give its errors)."""
-    import pyarrow as pa
-    import pytest
-
-    from tasks.vision import vision_accuracy
-
     truth = pa.table({"scene_id": ["a", "b"], "n_blocks": [3, 2],
                       "block_x": [[0.0, 0.1, 0.2], [0.0, 0.3]], "block_y": [[0.0, 0.0, 0.0], [0.0, 0.0]]})
     samples = pa.table({
