@@ -38,6 +38,7 @@ from tasks.store import write_json  # noqa: E402
 
 SIGMAS = (0.0, 0.1)
 PAPER_SIMS = 1000 * 25 * 20  # the paper's grid: 1,000 scenes x 25 cells x 20 runs
+RUNS_PER_CALL = 20  # simulate_falls resets its world once per call: a scene's 20 runs in one cell
 
 
 def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, c: int,
@@ -68,9 +69,10 @@ def compare(towers, settings, p: ph.PhysicsParams):
     naive: pybullet's defaults (multibodies), a fresh world and all 200 steps. fast: ipe/physics.py as
     configured (maximal coordinates). fast_reduced: ipe/physics.py with pybullet's default multibodies.
     naive_maximal: a fresh world and all 200 steps with maximal coordinates, which isolates what the
-    world reuse and the early stop change (nothing, if they are right)."""
+    world reuse and the early stop change (nothing, if they are right). The fast runs reset their world
+    every RUNS_PER_CALL simulations, inside their timing, as simulate_falls does once per call."""
     c = pb.connect(pb.DIRECT)
-    world = ph._world()
+    world, world_reduced = ph._world(), ph._World()
     reduced = ph.PhysicsParams(**{**p.__dict__, "maximal_coordinates": False})
     out = {}
     for label, sigma, newtons in settings:
@@ -84,10 +86,13 @@ def compare(towers, settings, p: ph.PhysicsParams):
             t0 = time.perf_counter()
             a, _ = naive_once(start, angles, newtons, p, c)
             t1 = time.perf_counter()
-            world.configure(p)
+            if i % RUNS_PER_CALL == 0:
+                world.reset(p)
             b, b_moved = ph.run_once(world, start, angles, newtons, p)
             t2 = time.perf_counter()
-            r, _ = ph.run_once(world, start, angles, newtons, reduced)
+            if i % RUNS_PER_CALL == 0:
+                world_reduced.reset(reduced)
+            r, _ = ph.run_once(world_reduced, start, angles, newtons, reduced)
             t3 = time.perf_counter()
             t["naive"] += t1 - t0
             t["fast"] += t2 - t1

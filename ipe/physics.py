@@ -7,8 +7,9 @@ force of magnitude phi (times `force_scale` N, see flows/calibrate.py) acts at t
 face of the bottom block, its direction drawn uniformly from (0, 2 pi) and redrawn at 50 Hz. A run is a
 fall if the top block's height changed by more than 0.2 m at the end.
 
-Speed (benchmarks/bench_physics.py): one pybullet client per process holding the ground and the
-cube's collision shape, bodies removed and recreated per run (not resetSimulation), and an early stop
+Speed (benchmarks/bench_physics.py): one pybullet client per process; a fresh world (resetSimulation,
+ground, cube shape: ~1.8 ms) once per call of simulate_falls, so that a call's numbers never depend on
+what ran before it (see _World); within a call, bodies removed and recreated per run; and an early stop
 once the outcome is settled: after the force period (or under a force too weak to slide the bottom
 block, see PhysicsParams.holding_force), every block at rest; or, at any time, the top block clearly
 fallen and every block either moved or at rest. These two levers change no fall outcome (measured
@@ -37,6 +38,9 @@ from ipe.seeding import rng_for
 REST_SPEED = 1e-2
 REST_CHECKS = 3
 CHECK_EVERY = 2     # steps between early-stop checks (20 ms at the paper's dt)
+# Bumped whenever a change can alter any simulated number, so stored predictions are not reused across it
+# (2: a fresh world per call of simulate_falls, see _World).
+REVISION = 2
 
 
 @dataclass(frozen=True)
@@ -115,33 +119,36 @@ def _direction_index(step: int, params: PhysicsParams) -> int:
 # ------------------------------------------------------------------ the per-process pybullet world
 
 class _World:
-    """One DIRECT client per process: ground plane and cube shapes persist, tower bodies are recreated."""
+    """One DIRECT client per process. reset() gives a fresh world (ground plane, cube shape); runs then
+    remove and recreate only the tower's bodies.
+
+    Why a reset per call of simulate_falls: a world's history leaks into later runs. After other runs in
+    the same world, about 2% of runs end with positions differing by up to ~1e-5 m from the same run in a
+    fresh world (measured; the broadphase keeps counters and pair caches across runs), which chaos can
+    grow into a different outcome. A call's runs always go in the same order from a fresh world, so its
+    result depends on its inputs only, on any worker, after a retry and in any order of calls."""
 
     def __init__(self):
         self.client = pb.connect(pb.DIRECT)
-        c = self.client
-        self._plane_shape = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
-        self.plane = pb.createMultiBody(0, self._plane_shape, physicsClientId=c)
-        self._cubes: dict[float, int] = {}
         self.bodies: list[int] = []
-        self._configured = None
+
+    def reset(self, params: PhysicsParams):
+        c = self.client
+        pb.resetSimulation(physicsClientId=c)
+        pb.setGravity(0, 0, -params.gravity, physicsClientId=c)
+        pb.setTimeStep(params.dt, physicsClientId=c)
+        self.plane = pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c),
+                                        physicsClientId=c)
+        f, r = _per_body(params.friction), _per_body(params.restitution)
+        pb.changeDynamics(self.plane, -1, lateralFriction=f, restitution=r, physicsClientId=c)
+        self._cubes: dict[float, int] = {}
+        self.bodies = []
 
     def cube(self, size: float) -> int:
         if size not in self._cubes:
             self._cubes[size] = pb.createCollisionShape(
                 pb.GEOM_BOX, halfExtents=[size / 2] * 3, physicsClientId=self.client)
         return self._cubes[size]
-
-    def configure(self, params: PhysicsParams):
-        key = (params.gravity, params.dt, params.friction, params.restitution)
-        if key == self._configured:
-            return
-        c = self.client
-        pb.setGravity(0, 0, -params.gravity, physicsClientId=c)
-        pb.setTimeStep(params.dt, physicsClientId=c)
-        f, r = _per_body(params.friction), _per_body(params.restitution)
-        pb.changeDynamics(self.plane, -1, lateralFriction=f, restitution=r, physicsClientId=c)
-        self._configured = key
 
     def place(self, xyz: np.ndarray, params: PhysicsParams) -> list[int]:
         c = self.client
@@ -290,7 +297,7 @@ def simulate_falls(towers, sigma: float, phi: float, n_runs: int, seed_parts: tu
     if int(n_runs) != n_runs or n_runs < 1:
         raise ValueError(f"n_runs: must be an integer >= 1, got {n_runs!r}")
     world = _world()
-    world.configure(params)
+    world.reset(params)
     falls = np.zeros(n_runs, bool)
     moved = np.zeros(n_runs, float)
     for r in range(int(n_runs)):

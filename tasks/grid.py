@@ -19,6 +19,7 @@ import ray
 from tqdm import tqdm
 
 from conf import Config
+from ipe.physics import REVISION as SIMULATOR_REVISION
 from tasks import store
 from tasks.physics import SCHEMA, simulate_chunk_task, physics_params
 
@@ -31,7 +32,7 @@ def stage_dir(cfg: Config, model: str, force_scale: float, inputs_digest: str) -
     """Where one grid's cells live: named by the model, the force scale and what the rows depend on."""
     p = physics_params(cfg, force_scale)
     recipe = {"seed": cfg.seed, "n_runs": cfg.physics.n_runs, "physics": {k: getattr(p, k) for k in p.__dataclass_fields__},
-              "inputs": inputs_digest, "model": model}
+              "simulator": SIMULATOR_REVISION, "inputs": inputs_digest, "model": model}
     digest = hashlib.sha256(json.dumps(recipe, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return Path(cfg.data_root) / "predictions" / "grid" / f"{model}-fs{force_scale:g}-{digest}"
 

@@ -44,7 +44,7 @@ def test_contacts_have_the_papers_friction():
     # Bullet multiplies two bodies' coefficients; each body gets sqrt(0.2) so a contact has 0.2:
     # a block sliding on the ground decelerates at mu * g.
     w = ph._world()
-    w.configure(PARAMS)
+    w.reset(PARAMS)
     (b,) = w.place(np.array([[0.0, 0.0, 0.5]]), PARAMS)
     for _ in range(10):
         ph.pb.stepSimulation(physicsClientId=w.client)
@@ -104,6 +104,28 @@ def test_same_inputs_same_result_in_any_order_and_process(ray_2cpu):
     assert 0 < first["falls"].mean() < 1 or first["moved_fraction"].std() > 0  # a case where noise matters
     other_seed = simulate_falls(towers, sigma, phi, n, (2016, "det", "scene-2"), PARAMS)
     assert not np.array_equal(other_seed["moved_fraction"], first["moved_fraction"])
+
+
+def test_a_call_ends_bit_for_bit_the_same_whatever_ran_before_it():
+    """Outcomes are coarse: a world's history can leave the runs' end states differing by ~1e-5 m with
+    the same falls, and such a difference can flip an outcome elsewhere (chaos). So this compares where
+    every block ended, bit for bit, with the calls made in opposite orders in one process. Full runs:
+    without the reset per call, 3 of these 120 calls ended differently (with the early stop, none here)."""
+    rng = rng_for(12, "test_physics_history")
+    towers = [sample_tower(rng, 4, 0.29) for _ in range(60)]
+    full = dataclasses.replace(PARAMS, early_stop=False)
+
+    def end_states(order):
+        out = {}
+        for i in order:
+            for sigma, phi in ((0.1, 0.0), (0.1, 18_000.0)):
+                simulate_falls([towers[i]], sigma, phi, 1, ("history", i), full)
+                w = ph._world()  # the bodies of the call's last run are still in its world
+                out[i, phi] = [ph.pb.getBasePositionAndOrientation(b, physicsClientId=w.client) for b in w.bodies]
+        return out
+
+    forward, backward = end_states(range(len(towers))), end_states(reversed(range(len(towers))))
+    assert [k for k in forward if forward[k] != backward[k]] == []
 
 
 def test_ray_sweep_writes_one_row_per_scene_and_cell(ray_2cpu, tmp_path):
