@@ -123,9 +123,9 @@ class _World:
     remove and recreate only the tower's bodies.
 
     Why a reset per call of simulate_falls: a world's history leaks into later runs. After other runs in
-    the same world, about 2% of runs end with positions differing by up to ~1e-5 m from the same run in a
-    fresh world (measured; the broadphase keeps counters and pair caches across runs), which chaos can
-    grow into a different outcome. A call's runs always go in the same order from a fresh world, so its
+    the same world, 1-3% of full 200-step runs ended a few micrometres from where the same run ends in a
+    fresh world (measured; not the body ids' order; Bullet's broadphase keeps state across runs), which
+    chaos can grow into a different outcome. A call's runs always go in the same order from a fresh world, so its
     result depends on its inputs only, on any worker, after a retry and in any order of calls."""
 
     def __init__(self):
