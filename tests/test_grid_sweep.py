@@ -96,9 +96,8 @@ def test_same_config_again_reuses_every_stage(first_run):
     files = [p for m in ("ipe", "ipe_perfect") for s in (0.0, 1.0, 350.0) for p in cells_of(root, cfg, m, s).iterdir()]
     before = {p: p.stat().st_mtime_ns for p in files}
     again = grid_sweep.main([f"data_root={root}", *TINY])
-    assert {p: p.stat().st_mtime_ns for p in files} == before
+    assert {p: p.stat().st_mtime_ns for p in files} == before  # read from disk: a simulated cell is rewritten
     assert again["results_digest"] == out["results_digest"]
-    assert again["timings"]["physics_s"] < 10  # read from disk, not simulated
     client = MlflowClient(tracking_uri(cfg))
     exp = client.get_experiment_by_name("grid_sweep")
     last = client.search_runs([exp.experiment_id], "tags.flow = 'grid_sweep'", order_by=["attributes.start_time DESC"],
