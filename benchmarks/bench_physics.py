@@ -64,7 +64,8 @@ def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.Physic
 
 
 def compare(towers, settings, p: ph.PhysicsParams):
-    """Interleaved per simulation (same draws for every method), so machine load hits all alike.
+    """Interleaved per simulation (same draws for every method) and across settings (each tower in every
+    setting before the next tower), so the host's drift in speed hits every method and setting alike.
 
     naive: pybullet's defaults (multibodies), a fresh world and all 200 steps. fast: ipe/physics.py as
     configured (maximal coordinates). fast_reduced: ipe/physics.py with pybullet's default multibodies.
@@ -74,50 +75,55 @@ def compare(towers, settings, p: ph.PhysicsParams):
     c = pb.connect(pb.DIRECT)
     world, world_reduced = ph._world(), ph._World()
     reduced = ph.PhysicsParams(**{**p.__dict__, "maximal_coordinates": False})
-    out = {}
-    for label, sigma, newtons in settings:
-        t = dict.fromkeys(("naive", "fast", "fast_reduced"), 0.0)
-        same = dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal", "graded_fast_vs_naive_maximal"), 0)
-        rule = dict.fromkeys(("naive", "fast"), 0)
-        for i, (bx, by) in enumerate(towers):
+    t = {label: dict.fromkeys(("naive", "fast", "fast_reduced"), 0.0) for label, _, _ in settings}
+    same = {label: dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal", "graded_fast_vs_naive_maximal"), 0)
+            for label, _, _ in settings}
+    rule = {label: dict.fromkeys(("naive", "fast"), 0) for label, _, _ in settings}
+    runs = 0
+    for i, (bx, by) in enumerate(towers):
+        for label, sigma, newtons in settings:
             rng = rng_for("bench_physics", i, 0, sigma, newtons)
             noise, angles = ph._run_draws(rng, len(bx), sigma, p)
             start = ph.start_positions(bx + noise[:, 0], by + noise[:, 1], p.block_size)
+            fresh = runs % RUNS_PER_CALL == 0
+            runs += 1
             t0 = time.perf_counter()
             a, _ = naive_once(start, angles, newtons, p, c)
             t1 = time.perf_counter()
-            if i % RUNS_PER_CALL == 0:
+            if fresh:
                 world.reset(p)
             b, b_moved = ph.run_once(world, start, angles, newtons, p)
             t2 = time.perf_counter()
-            if i % RUNS_PER_CALL == 0:
+            if fresh:
                 world_reduced.reset(reduced)
             r, _ = ph.run_once(world_reduced, start, angles, newtons, reduced)
             t3 = time.perf_counter()
-            t["naive"] += t1 - t0
-            t["fast"] += t2 - t1
-            t["fast_reduced"] += t3 - t2
-            same["fast"] += a == b
-            same["fast_reduced"] += a == r
+            for k, dt in (("naive", t1 - t0), ("fast", t2 - t1), ("fast_reduced", t3 - t2)):
+                t[label][k] += dt
             full, full_moved = naive_once(start, angles, newtons, p, c, maximal=True)
-            same["fast_vs_naive_maximal"] += b == full
+            sm = same[label]
+            sm["fast"] += a == b
+            sm["fast_reduced"] += a == r
+            sm["fast_vs_naive_maximal"] += b == full
             # the graded response: what the early stop can change (a block at rest hit later by a falling one)
-            same["graded_fast_vs_naive_maximal"] += b_moved == full_moved
+            sm["graded_fast_vs_naive_maximal"] += b_moved == full_moved
             if newtons == 0:  # unforced: who agrees with the centre-of-mass rule
                 unstable = not is_stable(start[:, 0], start[:, 1])
-                rule["naive"] += a == unstable
-                rule["fast"] += b == unstable
-        n = len(towers)
-        row = {"sigma": sigma, "force_newtons": newtons, **{f"{k}_ms": 1e3 * v / n for k, v in t.items()},
-               "speedup": t["naive"] / t["fast"], "speedup_reduced": t["naive"] / t["fast_reduced"],
-               **{f"agreement_{k}": v / n for k, v in same.items()}}
+                rule[label]["naive"] += a == unstable
+                rule[label]["fast"] += b == unstable
+    n, out = len(towers), {}
+    for label, sigma, newtons in settings:
+        tl, sm = t[label], same[label]
+        row = {"sigma": sigma, "force_newtons": newtons, **{f"{k}_ms": 1e3 * v / n for k, v in tl.items()},
+               "speedup": tl["naive"] / tl["fast"], "speedup_reduced": tl["naive"] / tl["fast_reduced"],
+               **{f"agreement_{k}": v / n for k, v in sm.items()}}
         if newtons == 0:
-            row.update(rule_agreement_naive=rule["naive"] / n, rule_agreement_fast=rule["fast"] / n)
+            row.update(rule_agreement_naive=rule[label]["naive"] / n, rule_agreement_fast=rule[label]["fast"] / n)
         out[label] = row
         print(f"  {label:30s} naive {row['naive_ms']:6.2f} ms | fast {row['fast_ms']:6.2f} ms x{row['speedup']:.2f}, "
-              f"same {same['fast']}/{n} (vs naive with maximal coordinates {same['fast_vs_naive_maximal']}/{n}) | "
-              f"fast_reduced {row['fast_reduced_ms']:6.2f} ms x{row['speedup_reduced']:.2f}, same {same['fast_reduced']}/{n} | "
-              f"moved fraction as the full run {same['graded_fast_vs_naive_maximal']}/{n}",
+              f"same {sm['fast']}/{n} (vs naive with maximal coordinates {sm['fast_vs_naive_maximal']}/{n}) | "
+              f"fast_reduced {row['fast_reduced_ms']:6.2f} ms x{row['speedup_reduced']:.2f}, same {sm['fast_reduced']}/{n} | "
+              f"moved fraction as the full run {sm['graded_fast_vs_naive_maximal']}/{n}",
               flush=True)
     pb.disconnect(c)
     return out
