@@ -1,12 +1,12 @@
 """IPE physics: the fast simulation (ipe/physics.py) against the naive one, and 1 vs 2 Ray workers.
 
 Naive: resetSimulation and recreate everything (ground, shapes, bodies) for every simulation, default
-(reduced) coordinates, always the full 200 steps. Fast: ipe/physics.py (maximal coordinates, ground and
-collision shape kept, bodies removed and recreated, early stop); fast_reduced: the same with pybullet's
-default multibodies. All see the same towers, noise and force directions, so their fall outcomes are
-compared run by run: the fall outcome against the naive run, and against a fresh-world full run with maximal
-coordinates both the fall and the graded response (the fraction of blocks moved), which isolates what the
-world reuse and the early stop change.
+(reduced) coordinates, always the full 200 steps. Fast: ipe/physics.py (maximal coordinates, a fresh
+world every 20 runs as simulate_falls makes one per call, bodies removed and recreated in it, early
+stop); fast_reduced: the same with pybullet's default multibodies. All see the same towers, noise and
+force directions, so their fall outcomes are compared run by run: the fall outcome against the naive run,
+and against a fresh-world full run with maximal coordinates both the fall and the graded response (the
+fraction of blocks moved), which isolates what the world reuse and the early stop change.
 
     .venv/bin/python benchmarks/bench_physics.py [--towers 500] [--force-scale S] [--out benchmarks/results/physics.json]
 
