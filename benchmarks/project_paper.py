@@ -42,8 +42,12 @@ def main(argv=None):
     n_zero = len(cfg.grid.phi) - n_forced
     rows = []
     for model in cfg.grid.models:
-        # the phi = 0 column is the same under every force reading: simulated once per model
-        rows.append((f"physics {model} phi=0", n * runs * n_sigma * n_zero * column_ms["phi0"]))
+        # the phi = 0 column is the same under every force reading: simulated once per model. At sigma = 0
+        # the perfect IPE's runs of a scene are identical, so simulate_falls runs one (the full IPE's
+        # posterior samples repeat too, but by how much varies: counted in full)
+        once = (0.0 in cfg.grid.sigma) * n_zero if model == "ipe_perfect" else 0
+        sims = n * (runs * (n_sigma * n_zero - once) + once)
+        rows.append((f"physics {model} phi=0", sims * column_ms["phi0"]))
         for force in cfg.grid.forces:
             rows.append((f"physics {model} {force} phi>0", n * runs * n_sigma * n_forced * column_ms[force]))
     rows = [(name, sims_ms / 1e3 / ph["ray_2_vs_1_speedup"]) for name, sims_ms in rows]

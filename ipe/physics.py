@@ -39,7 +39,7 @@ REST_SPEED = 1e-2
 REST_CHECKS = 3
 CHECK_EVERY = 2     # steps between early-stop checks (20 ms at the paper's dt)
 # Bumped whenever a change can alter any simulated number, so stored predictions are not reused across it
-# (2: a fresh world per call of simulate_falls, see _World).
+# (2: a fresh world per call of simulate_falls, see _World, and runs with identical inputs simulated once).
 REVISION = 2
 
 
@@ -300,12 +300,20 @@ def simulate_falls(towers, sigma: float, phi: float, n_runs: int, seed_parts: tu
     world.reset(params)
     falls = np.zeros(n_runs, bool)
     moved = np.zeros(n_runs, float)
+    # Runs with identical inputs (at sigma = 0 the same start, and no force or the same directions) are
+    # simulated once: the same run in a fresh world. Simulating them again would only add the world's
+    # history to them (see _World), e.g. the perfect IPE's 20 runs of a tower at sigma = 0, phi = 0.
+    done: dict[tuple, tuple[bool, float]] = {}
     for r in range(int(n_runs)):
         bx, by = towers[r % len(towers)]
         rng = rng_for(*seed_parts, r, float(sigma), float(phi))
         noise, angles = _run_draws(rng, len(bx), sigma, params)
         start = start_positions(bx + noise[:, 0], by + noise[:, 1], params.block_size)
-        falls[r], moved[r] = run_once(world, start, angles, params.force_newtons(phi, len(bx)), params)
+        force = params.force_newtons(phi, len(bx))
+        key = (start.tobytes(), angles.tobytes() if force > 0 else b"", force)
+        if key not in done:
+            done[key] = run_once(world, start, angles, force, params)
+        falls[r], moved[r] = done[key]
     return {"falls": falls, "moved_fraction": moved}
 
 

@@ -128,6 +128,23 @@ def test_a_call_ends_bit_for_bit_the_same_whatever_ran_before_it():
     assert [k for k in forward if forward[k] != backward[k]] == []
 
 
+def test_runs_with_identical_inputs_are_simulated_once(monkeypatch):
+    calls = []
+    real = ph.run_once
+    monkeypatch.setattr(ph, "run_once", lambda *a: calls.append(a) or real(*a))  # counts, runs the real one
+    out = simulate_falls(STAIRCASE, 0.0, 0.0, 20, ("once",), PARAMS)  # no noise, no force: one run, 20 times
+    assert len(calls) == 1 and out["falls"].all() and len(set(out["moved_fraction"])) == 1
+    calls.clear()
+    simulate_falls(STAIRCASE + STRAIGHT, 0.0, 0.0, 6, ("once",), PARAMS)  # two candidates, alternating
+    assert len(calls) == 2
+    calls.clear()
+    simulate_falls(STAIRCASE, 0.0, 40.0, 6, ("once",), PARAMS)  # a force: every run its own directions
+    assert len(calls) == 6
+    calls.clear()
+    simulate_falls(STAIRCASE, 0.05, 0.0, 6, ("once",), PARAMS)  # noise: every run its own start
+    assert len(calls) == 6
+
+
 def test_ray_sweep_writes_one_row_per_scene_and_cell(ray_2cpu, tmp_path):
     cfg = load_config("laptop", {"data_root": str(tmp_path), "physics": {"n_runs": 3}})
     scenes = [("s-a", STRAIGHT), ("s-b", STAIRCASE), ("s-c", stable_set(1)),
