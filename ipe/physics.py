@@ -125,8 +125,8 @@ class _World:
     Why a reset per call of simulate_falls: a world's history leaks into later runs. After other runs in
     the same world, 1-3% of full 200-step runs ended a few micrometres from where the same run ends in a
     fresh world (measured; not the body ids' order; Bullet's broadphase keeps state across runs), which
-    chaos can grow into a different outcome. A call's runs always go in the same order from a fresh world, so its
-    result depends on its inputs only, on any worker, after a retry and in any order of calls."""
+    chaos can grow into a different outcome. A call's runs always go in the same order from a fresh
+    world, so its result depends on its inputs only: on any worker, after a retry, in any order."""
 
     def __init__(self):
         self.client = pb.connect(pb.DIRECT)

@@ -107,8 +107,8 @@ def test_same_inputs_same_result_in_any_order_and_process(ray_2cpu):
 
 
 def test_a_call_ends_bit_for_bit_the_same_whatever_ran_before_it():
-    """Outcomes are coarse: a world's history can leave the runs' end states differing by ~1e-5 m with
-    the same falls, and such a difference can flip an outcome elsewhere (chaos). So this compares where
+    """Outcomes are coarse: a world's history can leave the runs' end states micrometres apart with the
+    same falls, and such a difference can flip an outcome elsewhere (chaos). So this compares where
     every block ended, bit for bit, with the calls made in opposite orders in one process. Full runs:
     without the reset per call, 3 of these 120 calls ended differently (with the early stop, none here)."""
     rng = rng_for(12, "test_physics_history")
