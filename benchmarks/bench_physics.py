@@ -16,6 +16,7 @@ config's default (461, fitted to Table 1); phi = 40 is run both literally (40 N)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -41,21 +42,12 @@ PAPER_SIMS = 1000 * 25 * 20  # the paper's grid: 1,000 scenes x 25 cells x 20 ru
 RUNS_PER_CALL = 20  # simulate_falls resets its world once per call: a scene's 20 runs in one cell
 
 
-def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, c: int,
+def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, world: ph._World,
                maximal: bool = False) -> tuple[bool, float]:
-    pb.resetSimulation(physicsClientId=c)
-    pb.setGravity(0, 0, -p.gravity, physicsClientId=c)
-    pb.setTimeStep(p.dt, physicsClientId=c)
-    f, r = math.sqrt(p.friction), math.sqrt(p.restitution)
-    plane = pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c), physicsClientId=c)
-    pb.changeDynamics(plane, -1, lateralFriction=f, restitution=r, physicsClientId=c)
-    shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[p.block_size / 2] * 3, physicsClientId=c)
-    bodies = []
-    for xyz in start:
-        b = pb.createMultiBody(p.density * p.block_size ** 3, shape, basePosition=xyz.tolist(),
-                               useMaximalCoordinates=maximal, physicsClientId=c)
-        pb.changeDynamics(b, -1, lateralFriction=f, restitution=r, physicsClientId=c)
-        bodies.append(b)
+    """Everything made anew for this one run (resetSimulation, ground, shapes, bodies), all 200 steps."""
+    q = dataclasses.replace(p, maximal_coordinates=maximal)
+    world.reset(q)
+    bodies, c = world.place(start, q), world.client
     for k in range(p.n_steps):
         if k < p.n_force_steps and force > 0:
             ph.push(c, bodies[0], k, angles, force, p)  # the same perturbation and outcome rule as the fast run
@@ -72,9 +64,8 @@ def compare(towers, settings, p: ph.PhysicsParams):
     naive_maximal: a fresh world and all 200 steps with maximal coordinates, which isolates what the
     world reuse and the early stop change (nothing, if they are right). The fast runs reset their world
     every RUNS_PER_CALL simulations, inside their timing, as simulate_falls does once per call."""
-    c = pb.connect(pb.DIRECT)
-    world, world_reduced = ph._world(), ph._World()
-    reduced = ph.PhysicsParams(**{**p.__dict__, "maximal_coordinates": False})
+    naive_world, world, world_reduced = ph._World(), ph._world(), ph._World()
+    reduced = dataclasses.replace(p, maximal_coordinates=False)
     t = {label: dict.fromkeys(("naive", "fast", "fast_reduced"), 0.0) for label, _, _ in settings}
     same = {label: dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal", "graded_fast_vs_naive_maximal"), 0)
             for label, _, _ in settings}
@@ -88,7 +79,7 @@ def compare(towers, settings, p: ph.PhysicsParams):
             fresh = runs % RUNS_PER_CALL == 0
             runs += 1
             t0 = time.perf_counter()
-            a, _ = naive_once(start, angles, newtons, p, c)
+            a, _ = naive_once(start, angles, newtons, p, naive_world)
             t1 = time.perf_counter()
             if fresh:
                 world.reset(p)
@@ -100,7 +91,7 @@ def compare(towers, settings, p: ph.PhysicsParams):
             t3 = time.perf_counter()
             for k, dt in (("naive", t1 - t0), ("fast", t2 - t1), ("fast_reduced", t3 - t2)):
                 t[label][k] += dt
-            full, full_moved = naive_once(start, angles, newtons, p, c, maximal=True)
+            full, full_moved = naive_once(start, angles, newtons, p, naive_world, maximal=True)
             sm = same[label]
             sm["fast"] += a == b
             sm["fast_reduced"] += a == r
@@ -125,7 +116,8 @@ def compare(towers, settings, p: ph.PhysicsParams):
               f"fast_reduced {row['fast_reduced_ms']:6.2f} ms x{row['speedup_reduced']:.2f}, same {sm['fast_reduced']}/{n} | "
               f"moved fraction as the full run {sm['graded_fast_vs_naive_maximal']}/{n}",
               flush=True)
-    pb.disconnect(c)
+    for w in (naive_world, world_reduced):
+        pb.disconnect(w.client)
     return out
 
 
@@ -134,6 +126,12 @@ def _chunk(towers, sigma, newtons, p, offset, runs=4):
     for i, tower in enumerate(towers):
         ph.simulate_falls([tower], sigma, newtons, runs, ("bench_physics_ray", offset + i), p)
     return time.perf_counter() - t
+
+
+def _split(towers, n_chunks):
+    """[(chunk of towers, offset of its first)]: the same chunks for Ray and for plain processes."""
+    size = math.ceil(len(towers) / n_chunks)
+    return [(towers[a:a + size], a) for a in range(0, len(towers), size)]
 
 
 def ray_scaling(towers, sigma, newtons, p, n_chunks=32, repeats=5):
@@ -147,8 +145,7 @@ def ray_scaling(towers, sigma, newtons, p, n_chunks=32, repeats=5):
     task before sending the next costs the one-worker runs a few ms a task (20 tasks of 60 ms took
     1.28 s), about 1% of a 0.3 s chunk, which favours two workers by that much."""
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    size = math.ceil(len(towers) / n_chunks)
-    chunks = [(towers[a:a + size], a) for a in range(0, len(towers), size)]
+    chunks = _split(towers, n_chunks)
     task = ray.remote(num_cpus=1)(_chunk)
 
     def run(window):
@@ -184,8 +181,7 @@ def _chunks_task(args):
 def process_scaling(towers, sigma, newtons, p, n_chunks=32, repeats=5):
     """The machine's own ceiling for two workers: the same chunks in one, then two, plain processes (no
     Ray), warmed and alternated like ray_scaling. Two busy cores of this VM are each slower than one."""
-    size = math.ceil(len(towers) / n_chunks)
-    chunks = [(towers[a:a + size], sigma, newtons, p, a) for a in range(0, len(towers), size)]
+    chunks = [(ch, sigma, newtons, p, a) for ch, a in _split(towers, n_chunks)]
     walls = {1: [], 2: []}
     with multiprocessing.get_context("spawn").Pool(2) as pool:
         pool.map(_chunks_task, [[(towers[:40], sigma, newtons, p, 0)]] * 2, chunksize=1)  # warm both

@@ -157,8 +157,9 @@ class _World:
         shape = self.cube(params.block_size)
         mass = params.density * params.block_size ** 3
         f, r = _per_body(params.friction), _per_body(params.restitution)
-        # one createMultiBody per block: batchPositions is 2.5x cheaper a body, but once removed bodies'
-        # ids are reused it returns wrong ids (pybullet 3.2.x, measured), so it is not used
+        # one createMultiBody per block (~190 us each): batchPositions is ~4x cheaper a body, but once
+        # removed bodies' ids are reused it returns wrong ids, and even in a fresh world pybullet's client
+        # then miscounts the bodies (pybullet 3.2.7, measured), so it is not used
         self.bodies = []
         for p in xyz:
             b = pb.createMultiBody(mass, shape, basePosition=p.tolist(),
@@ -310,7 +311,7 @@ def simulate_falls(towers, sigma: float, phi: float, n_runs: int, seed_parts: tu
         noise, angles = _run_draws(rng, len(bx), sigma, params)
         start = start_positions(bx + noise[:, 0], by + noise[:, 1], params.block_size)
         force = params.force_newtons(phi, len(bx))
-        key = (start.tobytes(), angles.tobytes() if force > 0 else b"", force)
+        key = (start.tobytes(), angles.tobytes() if force > 0 else b"")  # phi is the call's
         if key not in done:
             done[key] = run_once(world, start, angles, force, params)
         falls[r], moved[r] = done[key]
