@@ -51,6 +51,7 @@ def perceptions(cfg: Config, geometry: pa.Table, progress: bool) -> tuple[dict, 
 
 def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     timings = {}
+    human, human_path = human_fall_proportions(cfg)  # first: a missing or bad file stops before any work
     t = time.perf_counter()
     ensure_datasets(cfg, [DATASET], progress=progress)
     geometry = read_dataset(cfg, DATASET, GEOMETRY_COLUMNS)
@@ -63,7 +64,6 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     timings["vision_s"] = time.perf_counter() - t
     if vision:
         run.log_metrics({f"vision_{k}": v for k, v in vision.items()})
-    human, human_path = human_fall_proportions(cfg)
     published = published_table1()
 
     grids, preds = {}, []

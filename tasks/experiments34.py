@@ -65,6 +65,7 @@ def _sizes_shown(trained: list[int]) -> list[int]:
 
 
 def _ipe_and_human_rows(cfg: Config, sets, progress: bool) -> tuple[list[dict], pa.Table]:
+    human, _ = human_fall_proportions(cfg)  # first: a missing or bad file stops before any work
     preds = [ipe_predictions(cfg, name, "ipe", progress) for name in sets]
     table = pa.concat_tables(preds)
     stable = truth(cfg, sets)
@@ -75,7 +76,6 @@ def _ipe_and_human_rows(cfg: Config, sets, progress: bool) -> tuple[list[dict], 
         d = p.to_pydict()
         row[name] = accuracy(d["pred_fall"], [stable[s] for s in d["scene_id"]])["acc_all"]
     rows = [row]
-    human, _ = human_fall_proportions(cfg)
     if human is not None:
         h = {"model": "Human", "kind": "human"}
         for name, p in zip(sets, preds):

@@ -90,6 +90,12 @@ def out_run_id(client, exp):
     return [r for r in runs if "mlflow.parentRunId" not in r.data.tags][0].info.run_id
 
 
+def test_a_missing_human_file_stops_before_any_stage(tmp_path, ray_session):
+    with pytest.raises(FileNotFoundError, match="human.responses"):
+        grid_sweep.main([f"data_root={tmp_path}", *TINY, f"human.responses={tmp_path}/none.csv"])
+    assert not any(p.name in ("stimuli", "vision", "predictions") for p in tmp_path.iterdir())
+
+
 def test_same_config_again_reuses_every_stage(first_run):
     root, out = first_run
     cfg = config_from_argv([f"data_root={root}", *TINY])
