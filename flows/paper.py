@@ -16,12 +16,13 @@ import time
 from conf.cli import parse_cli
 from tasks import cnn
 from tasks.paper import run_paper
+from tasks.responses import check_responses
 from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
 
 
 def main(argv=None):
-    cfg = parse_cli(argv, __doc__)
+    cfg = parse_cli(argv, __doc__, check_responses)
     cnn.plan(cfg)  # every config error before any compute
     init_ray(cfg.ray)
     t0 = time.perf_counter()

@@ -2,13 +2,14 @@
 from __future__ import annotations
 
 from conf.cli import parse_cli
+from tasks.responses import check_responses
 from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
 
 
 def report_flow(argv, doc: str, flow: str, work, report: str = "md") -> dict:
     """Runs work(cfg, run) under a parent run named `flow`; prints its report file and where things are."""
-    cfg = parse_cli(argv, doc)
+    cfg = parse_cli(argv, doc, check_responses)
     init_ray(cfg.ray)
     with flow_run(cfg, flow) as run:
         out = work(cfg, run)

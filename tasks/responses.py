@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from conf import Config
+from conf import Config, ConfigError
 
 HEADER = ("scene_id", "n_responses", "n_fall")
 
@@ -52,3 +52,14 @@ def human_fall_proportions(cfg: Config) -> tuple[dict[str, float] | None, Path]:
             raise FileNotFoundError(f"human.responses: {path} does not exist")
         return None, path
     return {sid: k / n for sid, n, k in read_responses(path) if n}, path
+
+
+def check_responses(cfg: Config) -> None:
+    """For parse_cli: the configured human-response file exists and reads, else a ConfigError naming
+    human.responses, before Ray, MLflow or any stage starts."""
+    try:
+        human_fall_proportions(cfg)
+    except (OSError, ValueError) as e:  # UnicodeDecodeError is a ValueError
+        why = str(e).removeprefix("human.responses: ")
+        raise ConfigError(f"human.responses: {why} (expected a CSV with the header {','.join(HEADER)}; "
+                          f"'' reads DATA_ROOT/human/human_responses.csv if it exists)") from None

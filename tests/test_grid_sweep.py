@@ -90,10 +90,13 @@ def out_run_id(client, exp):
     return [r for r in runs if "mlflow.parentRunId" not in r.data.tags][0].info.run_id
 
 
-def test_a_missing_human_file_stops_before_any_stage(tmp_path, ray_session):
-    with pytest.raises(FileNotFoundError, match="human.responses"):
+def test_a_missing_human_file_stops_before_any_stage(tmp_path, ray_session, capsys):
+    with pytest.raises(SystemExit) as stop:
         grid_sweep.main([f"data_root={tmp_path}", *TINY, f"human.responses={tmp_path}/none.csv"])
-    assert not any(p.name in ("stimuli", "vision", "predictions") for p in tmp_path.iterdir())
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert f"error: human.responses: {tmp_path}/none.csv does not exist" in err
+    assert list(tmp_path.iterdir()) == []  # no stage, and no MLflow store either
 
 
 def test_same_config_again_reuses_every_stage(first_run):

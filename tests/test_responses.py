@@ -34,3 +34,19 @@ def test_no_file_means_no_human_data_unless_one_was_named(tmp_path):
     assert human_fall_proportions(config_from_argv([f"data_root={tmp_path}"]))[0] is None
     with pytest.raises(FileNotFoundError, match="human.responses"):
         human_fall_proportions(config_from_argv([f"data_root={tmp_path}", f"human.responses={tmp_path}/no.csv"]))
+
+
+@pytest.mark.parametrize("flow", ["boundary", "transfer", "paper"])
+def test_the_analysis_flows_check_the_file_before_any_work(tmp_path, capsys, flow):
+    """A malformed file stops the flow at its command line (exit 2, the key and the line named), before
+    Ray, MLflow or any stage: nothing is written under the data root."""
+    import importlib
+    main = importlib.import_module(f"flows.{flow}").main
+    root = tmp_path / "data"
+    bad = write(tmp_path, "scene_id,n_responses,n_fall\ntest-000000,3,4\n")
+    with pytest.raises(SystemExit) as stop:
+        main([f"data_root={root}", f"human.responses={bad}"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert f"error: human.responses: {bad} line 2: need 0 <= n_fall <= n_responses" in err
+    assert not root.exists()
