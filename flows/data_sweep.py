@@ -23,7 +23,8 @@ resized from the 256 px stimuli to cnn.lenet_size / cnn.alexnet_size, ImageNet n
 left-right mirroring (stability is mirror-invariant); cnn.epochs passes, or more for small sets so that
 each model gets at least cnn.min_steps SGD steps; no early stopping (no validation split is taken from
 the training set). Pretrained AlexNet loads a local torchvision-format state dict
-(cnn.pretrained_weights); without it its rows say "not run" and why.
+(cnn.pretrained_weights); without it its rows say "not run" and why, and a named file that is missing or
+not such a state dict stops the flow at its command line.
 """
 import sys
 import time
@@ -36,8 +37,7 @@ from tasks.tables import published_results
 from tasks.tracking import flow_run, ui_command
 
 def main(argv=None):
-    cfg = parse_cli(argv, __doc__)
-    cnn.plan(cfg)  # every config error before any compute
+    cfg = parse_cli(argv, __doc__, cnn.plan)  # every config error before any compute
     init_ray(cfg.ray)
     t0 = time.perf_counter()
     ensure_datasets(cfg, ["train", *cnn.EVAL_SETS])

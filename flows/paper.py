@@ -21,9 +21,13 @@ from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
 
 
+def check_inputs(cfg):
+    check_responses(cfg)
+    cnn.plan(cfg)
+
+
 def main(argv=None):
-    cfg = parse_cli(argv, __doc__, check_responses)
-    cnn.plan(cfg)  # every config error before any compute
+    cfg = parse_cli(argv, __doc__, check_inputs)  # every config error before any compute
     init_ray(cfg.ray)
     t0 = time.perf_counter()
     with flow_run(cfg, "paper") as run:

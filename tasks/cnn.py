@@ -72,17 +72,19 @@ def sizes(cfg: Config) -> list[int]:
 
 
 def pretrained_status(cfg: Config) -> str | None:
-    """None when the pretrained AlexNet can run; else the reason it is not run. A file that is there but is
-    not an AlexNet state dict is an error, raised here before any training."""
+    """None when the pretrained AlexNet can run; else (no file given) the reason it is not run. A file
+    named but missing, or not an AlexNet state dict, is an error, raised here before any training."""
     path = cfg.cnn.pretrained_weights
     if not path:
         return "not run: cnn.pretrained_weights is '' (no ImageNet AlexNet weights file given; nothing is downloaded)"
     if not Path(path).is_file():
-        return f"not run: cnn.pretrained_weights file {path} does not exist (nothing is downloaded)"
+        raise ConfigError(f"cnn.pretrained_weights: {path} does not exist (a torchvision-format AlexNet state "
+                          "dict; nothing is downloaded; '' skips the pretrained AlexNet)")
     try:
         load_pretrained(AlexNet(), read_weights(path))
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same config error
-        raise ConfigError(f"cnn.pretrained_weights: {path} is not a usable AlexNet state dict ({e})") from None
+        raise ConfigError(f"cnn.pretrained_weights: {path} is not a usable AlexNet state dict "
+                          f"({type(e).__name__}: {e})") from None
     return None
 
 

@@ -67,9 +67,10 @@ def test_alexnet_loads_a_torchvision_state_dict_but_its_head(tmp_path):
     bad = dict(imagenet, **{"features.3.weight": torch.zeros(192, 64, 3, 3)})
     with pytest.raises(ValueError, match="features.3.weight"):
         load_pretrained(AlexNet(), bad)
-    # through the config: a usable file runs, an absent one is 'not run' with its reason, a bad one is an error
+    # through the config: a usable file runs; a named file that is missing or bad is an error (none named: not run)
     assert tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path / 'alexnet.pth'}")) is None
-    assert "does not exist" in tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path}/x"))
+    with pytest.raises(ConfigError, match=f"cnn.pretrained_weights: {tmp_path}/x does not exist"):
+        tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path}/x"))
     torch.save({"features.0.weight": torch.zeros(1)}, tmp_path / "bad.pth")
     with pytest.raises(ConfigError, match="cnn.pretrained_weights"):
         tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path / 'bad.pth'}"))
@@ -189,3 +190,15 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     sweep2, _ = data_sweep.main(args)
     assert sweep2["records"][0]["metrics"] == sweep["records"][0]["metrics"]
     assert len(client.search_runs([exp.experiment_id])) == 2 * len(runs)
+
+
+@pytest.mark.parametrize("flow", ["data_sweep", "paper"])
+def test_a_named_weights_file_that_is_missing_stops_the_flow_before_any_work(tmp_path, capsys, flow):
+    import importlib
+    main = importlib.import_module(f"flows.{flow}").main
+    root = tmp_path / "data"
+    with pytest.raises(SystemExit) as stop:
+        main([f"data_root={root}", f"cnn.pretrained_weights={tmp_path}/alexnet.pth"])
+    assert stop.value.code == 2
+    assert f"error: cnn.pretrained_weights: {tmp_path}/alexnet.pth does not exist" in capsys.readouterr().err
+    assert not root.exists()  # no stimuli, no MLflow store
