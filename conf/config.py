@@ -12,6 +12,7 @@ import json
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import urlparse
 
 import yaml
 
@@ -315,7 +316,18 @@ def parse_overrides(args: list[str]) -> dict:
     return tree
 
 
+# MLflow 3's tracking stores by URI scheme ('' is a local folder); a dialect as in postgresql+psycopg2 counts
+# as its database
+TRACKING_SCHEMES = ("", "file", "sqlite", "postgresql", "mysql", "mssql", "http", "https", "databricks",
+                    "databricks-uc", "uc")
+
+
 def _validate(cfg: Config) -> Config:
+    scheme = urlparse(cfg.tracking.uri).scheme.split("+")[0]
+    if cfg.tracking.uri and scheme not in TRACKING_SCHEMES:
+        raise ConfigError(f"tracking.uri: scheme {scheme!r} of {cfg.tracking.uri!r} is not an MLflow store; choose "
+                          f"from {', '.join(s + '://' for s in TRACKING_SCHEMES if s)} or a folder ('' = "
+                          "sqlite:///DATA_ROOT/mlflow.db)")
     v = cfg.vision
     if v.min_blocks > v.max_blocks:
         raise ConfigError(f"vision.min_blocks ({v.min_blocks}) must be <= vision.max_blocks ({v.max_blocks})")

@@ -12,6 +12,11 @@ def init_ray(ray_conf) -> None:
         return
     address = ray_conf.address or os.environ.get("RAY_ADDRESS") or None
     if address:
-        ray.init(address=address)
+        try:
+            ray.init(address=address)
+        except ConnectionError as e:  # name the setting, not only Ray's internals
+            source = "ray.address" if ray_conf.address else "RAY_ADDRESS"
+            raise ConnectionError(f"{source}={address}: no Ray cluster answered ({e}); leave ray.address "
+                                  "and RAY_ADDRESS empty to start a local Ray") from None
     else:
         ray.init(num_cpus=ray_conf.num_cpus or None, include_dashboard=False)

@@ -41,12 +41,18 @@ def test_overrides_dotted_keys_and_lists():
     ("grid.forces=[newtons]", ["grid.forces[0]", "literal, calibrated"]),
     ("grid.forces=[]", ["grid.forces", "at least one"]),
     ("n_test", ["key=value"]),
+    ("tracking.uri=bogus://x", ["tracking.uri", "'bogus'", "sqlite://", "http://"]),
 ])
 def test_bad_values_name_the_key_and_what_is_allowed(arg, words):
     with pytest.raises(ConfigError) as e:
         config_from_argv([arg])
     for w in words:
         assert w in str(e.value)
+
+
+def test_tracking_uris_mlflow_takes_are_accepted():
+    for uri in ("sqlite:////tmp/a.db", "http://mlflow:5000", "postgresql+psycopg2://u@h/db", "/tmp/mlruns"):
+        assert config_from_argv([f"tracking.uri={uri}"]).tracking.uri == uri
 
 
 def test_help_lists_every_key_with_default():
