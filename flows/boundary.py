@@ -7,7 +7,8 @@ Usage:
     python flows/boundary.py --help
 
 Run flows/data_sweep.py first for the CNN rows (missing ones are reported as not run, with the reason).
-Writes DATA_ROOT/reports/boundary/<config digest>/ (boundary.md, boundary.csv, boundary_bars.png).
+Writes DATA_ROOT/reports/boundary/<config digest>/ (boundary.md, boundary.csv, boundary_bars.png,
+ipe_predictions.parquet).
 """
 import sys
 

@@ -9,8 +9,8 @@ Usage:
     python flows/data_sweep.py --help                            # every key, default and meaning
 
 Makes the stimuli it needs (train, test, boundary, transfer sets) if missing. A killed sweep rerun with
-the same config resumes: finished trainings are reused, unfinished ones restart from their last epoch's
-checkpoint. Writes DATA_ROOT/cnn/reports/ (predictions.parquet, table2_cnn.*, table3_cnn.*, figure3.png,
+the same config resumes: finished trainings are reused, unfinished ones restart from their last checkpoint
+(one every cnn.checkpoint_steps SGD steps, at an epoch's end, and after the last epoch). Writes DATA_ROOT/cnn/reports/ (predictions.parquet, table2_cnn.*, table3_cnn.*, figure3.png,
 summary.json); the MLflow parent run has one child per training (and per network not run, with why).
 
 Training, as the paper states: SGD, lr 0.01 (LeNet, fine-tuning) and 0.2 (AlexNet from scratch). Our choices,

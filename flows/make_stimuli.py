@@ -1,4 +1,4 @@
-"""Render every stimulus dataset the profile names to Parquet under DATA_ROOT/stimuli/<dataset>/.
+"""Render every dataset in stimuli.datasets (default: all nine) to Parquet under DATA_ROOT/stimuli/<dataset>/.
 
 Usage:
     python flows/make_stimuli.py                                  # laptop profile, ./data
@@ -6,8 +6,8 @@ Usage:
     python flows/make_stimuli.py stimuli.datasets=[test,train] stimuli.n_train=5000
     python flows/make_stimuli.py --help                           # every key, default and meaning
 
-Datasets: test (Experiment 1), train (CNN pool), boundary_vi1..4 (Experiment 3), transfer3/5
-(Experiment 4). A rerun reuses every finished shard; a killed run resumes where it stopped.
+Datasets: test (Experiment 1), train (CNN pool), boundary_vi1..4 and boundary_unstable (Experiment 3),
+transfer3/5 (Experiment 4). A rerun reuses every finished shard; a killed run resumes where it stopped.
 """
 import sys
 import time

@@ -7,7 +7,8 @@ Usage:
     python flows/transfer.py --help
 
 Run flows/data_sweep.py first for the CNN rows (missing ones are reported as not run, with the reason).
-Writes DATA_ROOT/reports/transfer/<config digest>/ (table3.md, table3.csv, table3_bars.png).
+Writes DATA_ROOT/reports/transfer/<config digest>/ (table3.md, table3.csv, table3_bars.png,
+ipe_predictions.parquet).
 """
 import sys
 

@@ -2,7 +2,8 @@
 
 The driver checks the config, plans the trainings and runs as many TorchTrainers at once as the cluster
 holds (driver threads, each blocking in `fit()`; Ray places the workers). Each training reports a
-checkpoint every epoch under DATA_ROOT/cnn/ray/<training>; a killed sweep rerun with the same config gives
+checkpoint (at the first epoch end after every cnn.checkpoint_steps SGD steps, and after the last epoch)
+under DATA_ROOT/cnn/ray/<training>; a killed sweep rerun with the same config gives
 every unfinished training the same RunConfig(storage_path, name), so Ray Train hands it its latest
 checkpoint and it resumes there. A finished training's record (history, predictions) is written by the
 driver under DATA_ROOT/cnn/trials/ and is reused as is. Workers never log to MLflow; the driver does.
@@ -150,8 +151,9 @@ def cnn_dir(cfg: Config) -> Path:
 # ------------------------------------------------------------------ the Ray Train worker
 
 def train_loop(config: dict):
-    """One training on one Ray Train worker: resume from the latest checkpoint if any, report a checkpoint
-    each epoch, and after the last epoch (rank 0) predict on every evaluation set into that checkpoint."""
+    """One training on one Ray Train worker: resume from the latest checkpoint if any, report metrics each
+    epoch and a checkpoint as the module docstring says, and after the last epoch (rank 0) predict on
+    every evaluation set into that checkpoint."""
     torch.set_num_threads(config["threads"])
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
