@@ -192,5 +192,6 @@ def main(argv: list[str]) -> int:
 if __name__ == "__main__":
     try:
         sys.exit(main(sys.argv[1:]))
-    except ConfigError as e:
-        sys.exit(f"error: {e}")
+    except ConfigError as e:  # exit 2 with one line, as every flow's command line does (conf/cli.py)
+        print(f"error: {e}\n(run with --help for every key, its default and meaning)", file=sys.stderr)
+        sys.exit(2)

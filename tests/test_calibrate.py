@@ -1,0 +1,68 @@
+"""flows/calibrate.py: a tiny real fit (real stimuli, pybullet in Ray tasks, MLflow on SQLite), and its
+errors before any work."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from mlflow.tracking import MlflowClient
+
+from conf import config_from_argv
+from tasks.tables import published_results
+from tasks.tracking import tracking_uri
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "flows"))
+import calibrate  # noqa: E402
+
+TINY = ["stimuli.n_test=4", "physics.n_runs=2"]
+
+
+def test_a_tiny_fit_writes_logs_and_reports_both_grids(tmp_path, ray_session, capsys):
+    assert calibrate.main([f"data_root={tmp_path}", *TINY, "--lo=100", "--hi=1000", "--coarse=3", "--refine=1"]) == 0
+    res = json.loads((tmp_path / "calibration" / "force_scale.json").read_text())
+    ev = {e["force_scale"]: e["loss"] for e in res["evaluations"]}
+    assert len(ev) == 1 + 3 + 2 and 1.0 in ev  # the literal scale, the coarse grid, one golden-section step
+    assert res["loss"] == ev[res["force_scale"]] == min(ev.values())  # the best scale seen (4 scenes: ties)
+    assert res["loss_literal"] == ev[1.0]
+
+    table1 = np.array(published_results()["table1_ipe_grid"]["accuracy"], float)
+    ours, literal = np.array(res["grid_calibrated"]), np.array(res["grid_literal"])
+    assert np.array_equal(np.array(res["table1"]), table1)
+    assert np.allclose(np.array(res["residuals"]), ours - table1)
+    assert np.isclose(res["loss"], np.sum((ours - table1) ** 2))
+    assert set(np.unique(np.concatenate([ours, literal]))) <= {0.0, 25.0, 50.0, 75.0, 100.0}  # 4 scenes a cell
+    assert np.array_equal(ours[:, 0], literal[:, 0])  # phi = 0 applies no force: one column for every scale
+    assert len(res["cells"]) == 25
+
+    md = (tmp_path / "calibration" / "force_scale.md").read_text()
+    for heading in ("Table 1 (paper, %)", "Ours, literal force (force_scale = 1), %", "Ours, calibrated",
+                    "Residual, calibrated - Table 1"):
+        assert heading in md
+    assert f"physics.force_scale={res['force_scale']:.1f}" in capsys.readouterr().out
+
+    cfg = config_from_argv([f"data_root={tmp_path}", *TINY])
+    client = MlflowClient(tracking_uri(cfg))
+    exp = client.get_experiment_by_name("calibrate")
+    runs = client.search_runs([exp.experiment_id])
+    parent = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(parent) == 1 and len(children) == len(ev)
+    m = parent[0].data.metrics
+    assert m["force_scale"] == res["force_scale"] and m["loss"] == res["loss"]
+    assert sum(k.startswith("residual_") for k in m) == 25
+    assert np.isclose(m["residual_s0.1_p40"], ours[2, 2] - table1[2, 2])
+    assert sorted(float(c.data.params["force_scale"]) for c in children) == sorted(ev)  # repr round-trips
+    artifacts = {a.path for a in client.list_artifacts(parent[0].info.run_id)}
+    assert {"force_scale.json", "force_scale.md"} <= artifacts
+
+
+def test_bad_options_and_a_grid_other_than_table_1s_stop_before_any_work(tmp_path):
+    py = sys.executable
+    for args, words in ((["--coarse=1"], "--coarse must be >= 3"), (["--lo=5", "--hi=2"], "need 0 < lo < hi"),
+                        (["--step=2"], "--step: unknown option"), (["grid.sigma=[0,0.1]"], "grid.sigma / grid.phi")):
+        out = subprocess.run([py, "flows/calibrate.py", f"data_root={tmp_path}", *args], cwd=ROOT,
+                             capture_output=True, text=True)
+        assert out.returncode == 2 and "error: " in out.stderr and words in out.stderr, (args, out.stderr)
+    assert list(tmp_path.iterdir()) == []  # no stimuli, no MLflow store
