@@ -6,7 +6,10 @@ world every 20 runs as simulate_falls makes one per call, bodies removed and rec
 stop); fast_reduced: the same with pybullet's default multibodies. All see the same towers, noise and
 force directions, so their fall outcomes are compared run by run: the fall outcome against the naive run,
 and against a fresh-world full run with maximal coordinates both the fall and the graded response (the
-fraction of blocks moved), which isolates what the world reuse and the early stop change.
+fraction of blocks moved), which isolates what the world reuse and the early stop change. The noise floor:
+the naive run against itself started 1 um to the side, what any method that does not repeat the naive
+run's arithmetic exactly can hope for (if it is far above the fast run's agreement, the disagreement is
+the model, not chaos).
 
     .venv/bin/python benchmarks/bench_physics.py [--towers 500] [--force-scale S] [--out benchmarks/results/physics.json]
 
@@ -40,6 +43,7 @@ from tasks.store import write_json  # noqa: E402
 SIGMAS = (0.0, 0.1)
 PAPER_SIMS = 1000 * 25 * 20  # the paper's grid: 1,000 scenes x 25 cells x 20 runs
 RUNS_PER_CALL = 20  # simulate_falls resets its world once per call: a scene's 20 runs in one cell
+SHIFT = 1e-6  # m, every block's start moved along x for the noise floor (the size of the world-history drift, see ipe/physics.py _World)
 
 
 def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, world: ph._World,
@@ -67,8 +71,8 @@ def compare(towers, settings, p: ph.PhysicsParams):
     naive_world, world, world_reduced = ph._World(), ph._world(), ph._World()
     reduced = dataclasses.replace(p, maximal_coordinates=False)
     t = {label: dict.fromkeys(("naive", "fast", "fast_reduced"), 0.0) for label, _, _ in settings}
-    same = {label: dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal", "graded_fast_vs_naive_maximal"), 0)
-            for label, _, _ in settings}
+    same = {label: dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal", "graded_fast_vs_naive_maximal",
+                                  "naive_shifted"), 0) for label, _, _ in settings}
     rule = {label: dict.fromkeys(("naive", "fast"), 0) for label, _, _ in settings}
     runs = 0
     for i, (bx, by) in enumerate(towers):
@@ -92,12 +96,14 @@ def compare(towers, settings, p: ph.PhysicsParams):
             for k, dt in (("naive", t1 - t0), ("fast", t2 - t1), ("fast_reduced", t3 - t2)):
                 t[label][k] += dt
             full, full_moved = naive_once(start, angles, newtons, p, naive_world, maximal=True)
+            shifted, _ = naive_once(start + (SHIFT, 0.0, 0.0), angles, newtons, p, naive_world)
             sm = same[label]
             sm["fast"] += a == b
             sm["fast_reduced"] += a == r
             sm["fast_vs_naive_maximal"] += b == full
             # the graded response: what the early stop can change (a block at rest hit later by a falling one)
             sm["graded_fast_vs_naive_maximal"] += b_moved == full_moved
+            sm["naive_shifted"] += a == shifted
             if newtons == 0:  # unforced: who agrees with the centre-of-mass rule
                 unstable = not is_stable(start[:, 0], start[:, 1])
                 rule[label]["naive"] += a == unstable
@@ -114,7 +120,8 @@ def compare(towers, settings, p: ph.PhysicsParams):
         print(f"  {label:30s} naive {row['naive_ms']:6.2f} ms | fast {row['fast_ms']:6.2f} ms x{row['speedup']:.2f}, "
               f"same {sm['fast']}/{n} (vs naive with maximal coordinates {sm['fast_vs_naive_maximal']}/{n}) | "
               f"fast_reduced {row['fast_reduced_ms']:6.2f} ms x{row['speedup_reduced']:.2f}, same {sm['fast_reduced']}/{n} | "
-              f"moved fraction as the full run {sm['graded_fast_vs_naive_maximal']}/{n}",
+              f"moved fraction as the full run {sm['graded_fast_vs_naive_maximal']}/{n} | "
+              f"naive vs naive shifted {SHIFT:g} m {sm['naive_shifted']}/{n}",
               flush=True)
     for w in (naive_world, world_reduced):
         pb.disconnect(w.client)
@@ -250,6 +257,8 @@ def main(argv=None):
         "outcome_agreement": mean("agreement_fast"),
         "outcome_agreement_unforced_or_weak_force": float(np.mean([v["agreement_fast"] for v in weak])),
         "outcome_agreement_calibrated_force": float(np.mean([v["agreement_fast"] for v in forced])),
+        "noise_floor_naive_vs_naive_shifted": mean("agreement_naive_shifted"),
+        "noise_floor_calibrated_force": float(np.mean([v["agreement_naive_shifted"] for v in forced])),
         "outcome_agreement_vs_naive_with_maximal_coordinates": mean("agreement_fast_vs_naive_maximal"),
         "graded_response_agreement_vs_naive_with_maximal_coordinates": mean("agreement_graded_fast_vs_naive_maximal"),
         "fast_reduced_ms_per_sim": reduced_ms, "speedup_reduced": naive_ms / reduced_ms,
@@ -265,7 +274,8 @@ def main(argv=None):
     print(f"naive {naive_ms:.2f} ms/sim, fast {fast_ms:.2f} ms/sim: x{naive_ms / fast_ms:.2f}; same outcome "
           f"{100 * result['outcome_agreement']:.2f}% (unforced/weak {100 * result['outcome_agreement_unforced_or_weak_force']:.2f}%, "
           f"calibrated force {100 * result['outcome_agreement_calibrated_force']:.2f}%; vs naive with maximal "
-          f"coordinates {100 * result['outcome_agreement_vs_naive_with_maximal_coordinates']:.2f}%, moved fraction "
+          f"coordinates {100 * result['outcome_agreement_vs_naive_with_maximal_coordinates']:.2f}%, noise floor "
+          f"{100 * result['noise_floor_naive_vs_naive_shifted']:.2f}%, calibrated {100 * result['noise_floor_calibrated_force']:.2f}%; moved fraction "
           f"{100 * result['graded_response_agreement_vs_naive_with_maximal_coordinates']:.2f}%); "
           f"fast_reduced x{naive_ms / reduced_ms:.2f}, same {100 * result['outcome_agreement_reduced']:.2f}%; "
           f"2 workers x{ratio:.2f} (median of pairs; best runs x{ray_fig['best_ratio']:.2f}; plain processes "
