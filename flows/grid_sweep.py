@@ -31,7 +31,8 @@ def main(argv=None):
         out = run_experiment1(cfg, run)
         previous = run.previous_run()
         changed = previous is not None and previous.data.tags.get("results_digest") != out["results_digest"]
-        run.set_tags({"results_digest": out["results_digest"], "results_changed": str(changed).lower()})
+        run.set_tags({"results_digest": out["results_digest"], "results_changed": str(changed).lower(),
+                      "previous_run": previous.info.run_id if previous is not None else "none"})
         run.log_metrics({k: v for k, v in out["timings"].items()} | {"wall_s": time.perf_counter() - t0})
     print(out["files"]["table1_md"].read_text())
     if changed:

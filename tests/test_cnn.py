@@ -129,8 +129,11 @@ def test_resumed_training_equals_an_uninterrupted_one(data_root, tmp_path):
     fit(spec, stream(), on_epoch=lambda s: torch.save(s, tmp_path / f"e{s['epoch']}.pt") or saved.append(1),
         stop_after=0)
     assert saved == [1]
-    resumed, hist2 = fit(spec, stream(), saved=torch.load(tmp_path / "e0.pt", weights_only=False))
+    checkpoint = torch.load(tmp_path / "e0.pt", weights_only=False)
+    resumed, hist2 = fit(spec, stream(), saved=checkpoint)
     assert [h["epoch"] for h in hist2] == [0, 1, 2] and hist2[2]["train_loss"] == hist[2]["train_loss"]
+    # epoch 0 came from the checkpoint, not from training again (a rerun would time it anew)
+    assert hist2[0] == checkpoint["history"][0] and hist2[0]["epoch_seconds"] != hist[0]["epoch_seconds"]
     for (k, v), w in zip(whole.state_dict().items(), resumed.state_dict().values()):
         assert torch.equal(v, w), k
 
@@ -145,6 +148,7 @@ def test_ray_train_resumes_from_its_checkpoint(data_root):
     assert first["predictions"] is None and [h["epoch"] for h in first["history"]] == [0]
     rec = tcnn.fit_trial(cfg, t, gpu=False)
     assert [h["epoch"] for h in rec["history"]] == [0, 1, 2]
+    assert rec["history"][0] == first["history"][0]  # restored from the checkpoint, not trained (and timed) again
     assert rec["predictions"].num_rows == 200 + 5 * 4 + 2 * 6  # test, 5 boundary sets, 2 transfer sets
     spec = tcnn.train_spec(cfg, t)
     torch.set_num_threads(1)  # the worker's thread count: same arithmetic, same bits
@@ -189,7 +193,11 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     # a rerun reuses the finished training (no refit) and logs it again under a new parent
     sweep2, _ = data_sweep.main(args)
     assert sweep2["records"][0]["metrics"] == sweep["records"][0]["metrics"]
-    assert len(client.search_runs([exp.experiment_id])) == 2 * len(runs)
+    assert sweep2["records"][0]["fit_seconds"] == sweep["records"][0]["fit_seconds"]
+    again = client.search_runs([exp.experiment_id])
+    assert len(again) == 2 * len(runs)
+    relogged = [r for r in again if r.info.run_id not in {x.info.run_id for x in runs} and r.info.run_name == lenet.info.run_name]
+    assert len(relogged) == 1 and relogged[0].data.tags["reused"] == "true" and lenet.data.tags["reused"] == "false"
 
 
 @pytest.mark.parametrize("flow", ["data_sweep", "paper"])

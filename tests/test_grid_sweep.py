@@ -99,20 +99,43 @@ def test_a_missing_human_file_stops_before_any_stage(tmp_path, ray_session, caps
     assert list(tmp_path.iterdir()) == []  # no stage, and no MLflow store either
 
 
-def test_same_config_again_reuses_every_stage(first_run):
+def latest_parent(cfg):
+    client = MlflowClient(tracking_uri(cfg))
+    exp = client.get_experiment_by_name("grid_sweep")
+    runs = client.search_runs([exp.experiment_id], "tags.flow = 'grid_sweep'", order_by=["attributes.start_time DESC"],
+                              max_results=50)
+    return client, [r for r in runs if "mlflow.parentRunId" not in r.data.tags][0]
+
+
+def test_same_config_again_reuses_every_stage(first_run, capsys):
     root, out = first_run
     cfg = config_from_argv([f"data_root={root}", *TINY])
     files = [p for m in ("ipe", "ipe_perfect") for s in (0.0, 1.0, 350.0) for p in cells_of(root, cfg, m, s).iterdir()]
     before = {p: p.stat().st_mtime_ns for p in files}
+    _, previous = latest_parent(cfg)
     again = grid_sweep.main([f"data_root={root}", *TINY])
     assert {p: p.stat().st_mtime_ns for p in files} == before  # read from disk: a simulated cell is rewritten
     assert again["results_digest"] == out["results_digest"]
-    client = MlflowClient(tracking_uri(cfg))
-    exp = client.get_experiment_by_name("grid_sweep")
-    last = client.search_runs([exp.experiment_id], "tags.flow = 'grid_sweep'", order_by=["attributes.start_time DESC"],
-                              max_results=50)
-    last = [r for r in last if "mlflow.parentRunId" not in r.data.tags][0]
+    _, last = latest_parent(cfg)
+    assert last.data.tags["previous_run"] == previous.info.run_id  # compared with the run before it
     assert last.data.tags["results_changed"] == "false"
+    assert "NOTE: results differ" not in capsys.readouterr().out
+
+
+def test_a_rerun_whose_results_differ_is_flagged(first_run, capsys):
+    """The previous run of this config is given other results (as if the code had changed them since):
+    the rerun says so in a tag the UI can filter on and in a line of its summary."""
+    root, out = first_run
+    cfg = config_from_argv([f"data_root={root}", *TINY])
+    client, previous = latest_parent(cfg)
+    client.set_tag(previous.info.run_id, "results_digest", "0" * len(out["results_digest"]))
+    capsys.readouterr()
+    grid_sweep.main([f"data_root={root}", *TINY])
+    _, last = latest_parent(cfg)
+    assert last.data.tags["previous_run"] == previous.info.run_id
+    assert last.data.tags["results_changed"] == "true"
+    assert last.data.tags["results_digest"] == out["results_digest"]
+    assert f"NOTE: results differ from the previous run of this config ({previous.info.run_id})" in capsys.readouterr().out
 
 
 def test_an_added_sigma_computes_only_its_cells(first_run):
@@ -145,9 +168,10 @@ def test_a_killed_run_resumes_with_identical_results(first_run, tmp_path, ray_se
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    done_before = {p for f in folders for p in f.glob("cell-*.parquet")}
+    done_before = {p: p.stat().st_mtime_ns for f in folders for p in f.glob("cell-*.parquet")}
     assert 0 < len(done_before) < 4
     resumed = grid_sweep.main(args[:-1])
+    assert {p: p.stat().st_mtime_ns for p in done_before} == done_before  # finished cells reused, not redone
     ours = pq.read_table(resumed["files"]["predictions"]).to_pylist()
     theirs = [r for r in pq.read_table(out["files"]["predictions"]).to_pylist() if r["model"] == "ipe_perfect"]
     key = lambda r: (r["force_scale"], r["sigma"], r["phi"], r["scene_id"])  # noqa: E731

@@ -121,12 +121,18 @@ def test_growing_a_dataset_keeps_its_first_scenes(tmp_path, ray_session):
 def test_a_changed_config_is_refused_not_mixed(made):
     root, _ = made
     changed = small_cfg(root, "render.fov_deg=40")
+    assert dataset_dir(changed, "test") == dataset_dir(small_cfg(root), "test")  # one folder per dataset, any config
+
+    def snapshot():
+        return {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in (root / "stimuli").rglob("*") if p.is_file()}
+    before = snapshot()
     with pytest.raises(StaleDatasetError, match="another configuration"):
         ensure_datasets(changed, progress=False)
     with pytest.raises(StaleDatasetError):
         read_dataset(changed, "test")
-    before = sorted(p.name for p in dataset_dir(changed, "test").iterdir())
-    assert before == sorted(p.name for p in dataset_dir(small_cfg(root), "test").iterdir())
+    # nothing written, removed or rewritten: the old config's dataset is intact and still readable
+    assert snapshot() == before
+    assert read_dataset(small_cfg(root), "test").num_rows > 0
 
 
 def test_shards_are_small_files_in_scene_order(made):
