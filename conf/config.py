@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +46,9 @@ class RayConf:
 
 @dataclass(frozen=True)
 class WorldConf:
-    block_size: float = _f(1.0, "side of each cubic block, metres", min=0.0, min_exclusive=True)
+    block_size: float = _f(1.0, "side of each cubic block, metres: the paper's 1 m, the only size supported (the "
+                           "towers' offsets, the camera ranges and the boundary sets are in block units)",
+                           choices=(1.0,))
     density: float = _f(500.0, "block density, kg/m^3", min=0.0, min_exclusive=True)
     offset_sd4: float = _f(0.29, "sd (m) of each block's horizontal offset from the block below, 4-block towers "
                            "(the paper's value); other tower sizes use the sd that makes half stable, computed",
@@ -229,17 +233,27 @@ def _hints(cls) -> dict:
     return typing.get_type_hints(cls)
 
 
+# YAML 1.1 (PyYAML) reads 1e-3 and 2e5 as strings (it wants 1.0e-3): numbers in that form are numbers here
+_SCIENTIFIC = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+")
+
+
 def _check_scalar(key: str, value, typ, meta: dict):
     if typ is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
         return value
+    if typ in (int, float) and isinstance(value, str) and _SCIENTIFIC.fullmatch(value.strip()):
+        value = float(value)
+        if typ is int and value.is_integer():
+            value = int(value)
     if typ is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
     elif typ is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
         value = float(value)
     elif typ is str:
         if not isinstance(value, (str, int, float)) or isinstance(value, bool):
@@ -280,7 +294,11 @@ def _build(cls, data: dict, prefix: str):
             if not isinstance(value, (list, tuple)):
                 value = [value]
             elem = _element_type(f.default)
-            kwargs[name] = tuple(_check_scalar(f"{key}[{i}]", v, elem, f.metadata) for i, v in enumerate(value))
+            items = tuple(_check_scalar(f"{key}[{i}]", v, elem, f.metadata) for i, v in enumerate(value))
+            repeated = sorted({v for v in items if items.count(v) > 1}, key=str)
+            if repeated:  # a repeated cell, network or dataset would be computed twice and counted twice
+                raise ConfigError(f"{key}: {repeated[0]!r} is listed twice; list each value once")
+            kwargs[name] = items
         else:
             kwargs[name] = _check_scalar(key, value, typ, f.metadata)
     return cls(**kwargs)

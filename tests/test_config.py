@@ -24,6 +24,9 @@ def test_overrides_dotted_keys_and_lists():
     assert cfg.profile == "paper" and cfg.data_root == "/tmp/x"
     assert cfg.stimuli.n_test == 20 and cfg.grid.sigma == (0.0, 0.1)
     assert cfg.stimuli.datasets == ("test", "train") and cfg.render.shadows is True
+    # numbers in scientific notation, which YAML 1.1 alone would read as strings
+    sci = config_from_argv(["cnn.lr_lenet=1e-3", "stimuli.n_train=2e5", "physics.force_scale=4.6E2"])
+    assert sci.cnn.lr_lenet == 0.001 and sci.stimuli.n_train == 200_000 and sci.physics.force_scale == 460.0
 
 
 @pytest.mark.parametrize("arg, words", [
@@ -42,6 +45,16 @@ def test_overrides_dotted_keys_and_lists():
     ("grid.forces=[]", ["grid.forces", "at least one"]),
     ("n_test", ["key=value"]),
     ("tracking.uri=bogus://x", ["tracking.uri", "'bogus'", "sqlite://", "http://"]),
+    ("grid.sigma=[0,0.1,0.1]", ["grid.sigma", "0.1", "twice"]),
+    ("cnn.networks=[lenet,lenet]", ["cnn.networks", "'lenet'", "twice"]),
+    ("stimuli.datasets=[test,test]", ["stimuli.datasets", "'test'", "twice"]),
+    ("vision.min_blocks=7", ["vision.min_blocks (7)", "vision.max_blocks"]),
+    ("vision.burn_in=100000", ["vision.burn_in", "vision.steps"]),
+    ("vision.anneal_steps=5000", ["vision.anneal_steps", "vision.burn_in"]),
+    ("physics.force_duration=3", ["physics.force_duration", "physics.duration"]),
+    ("world.block_size=0.5", ["world.block_size", "0.5", "choose from 1.0"]),
+    ("physics.force_scale=.inf", ["physics.force_scale", "finite"]),
+    ("stimuli.n_train=2.5e0", ["stimuli.n_train", "integer"]),
 ])
 def test_bad_values_name_the_key_and_what_is_allowed(arg, words):
     with pytest.raises(ConfigError) as e:
