@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from cnn.data import to_input
+from cnn.data import batches_per_worker, to_input
 from cnn.networks import build
 from ipe.seeding import derive_seed
 
@@ -52,9 +52,13 @@ class TrainSpec:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
 
-def epochs_for(size: int, batch_size: int, epochs: int, min_steps: int) -> int:
-    """`epochs` passes, or more for small sets so that every model gets at least `min_steps` SGD steps."""
-    return max(epochs, math.ceil(min_steps / math.ceil(size / batch_size)))
+def epochs_for(size: int, batch_size: int, epochs: int, min_steps: int, world: int = 1) -> int:
+    """`epochs` passes, or more for small sets so that every model gets at least `min_steps` SGD steps
+    (steps of the `world` data-parallel workers, which each take a share of an epoch's batches)."""
+    per_epoch = batches_per_worker(size, batch_size, world)
+    if per_epoch < 1:
+        raise ValueError(f"{size} images in batches of {batch_size} leave no SGD step for each of {world} workers")
+    return max(epochs, math.ceil(min_steps / per_epoch))
 
 
 def new_model(spec: TrainSpec, pretrained: dict | None = None) -> nn.Module:

@@ -10,6 +10,7 @@ driver under DATA_ROOT/cnn/trials/ and is reused as is. Workers never log to MLf
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -38,6 +39,9 @@ from conf import Config, ConfigError
 from tasks import store
 from tasks.stimuli import dataset_files, dataset_fingerprint
 
+# Bumped whenever a change can alter trained weights or predictions, so stored trainings are not reused
+# across it (1: world size, threads, device and the weights file's content joined the training's digest).
+CNN_REVISION = 1
 EVAL_SETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "boundary_unstable",
              "transfer3", "transfer5")
 PRED_SCHEMA = pa.schema([("scene_id", pa.string()), ("dataset", pa.string()), ("model", pa.string()),
@@ -66,10 +70,12 @@ def sizes(cfg: Config) -> list[int]:
         if s > cfg.stimuli.n_train:
             raise ConfigError(f"cnn.sizes[{i}]: {int(s)} is larger than the training pool "
                               f"(stimuli.n_train = {cfg.stimuli.n_train})")
+        if batches_per_worker(int(s), cfg.cnn.batch_size, cfg.cnn.num_workers) < 1:
+            raise ConfigError(f"cnn.num_workers: {cfg.cnn.num_workers} workers leave no SGD step to each for a training "
+                              f"set of {int(s)} (cnn.sizes[{i}]) in batches of {cfg.cnn.batch_size} (cnn.batch_size); "
+                              f"use at most {-(-int(s) // cfg.cnn.batch_size)} workers")
         out.append(int(s))
-    if len(set(out)) != len(out):
-        raise ConfigError(f"cnn.sizes: repeated size in {out}")
-    return sorted(out)
+    return sorted(out)  # a size listed twice is a config error already
 
 
 def pretrained_status(cfg: Config) -> str | None:
@@ -105,7 +111,7 @@ def plan(cfg: Config) -> tuple[list[Trial], dict[str, str]]:
 def train_spec(cfg: Config, t: Trial) -> TrainSpec:
     c = cfg.cnn
     lr = {"lenet": c.lr_lenet, "alexnet": c.lr_alexnet, "alexnet_pretrained": c.lr_finetune}[t.network]
-    epochs = epochs_for(t.size, c.batch_size, c.epochs, c.min_steps)
+    epochs = epochs_for(t.size, c.batch_size, c.epochs, c.min_steps, c.num_workers)
     return TrainSpec(network=t.network, image_size=c.lenet_size if t.network == "lenet" else c.alexnet_size,
                      lr=lr, momentum=c.momentum, weight_decay=c.weight_decay, batch_size=c.batch_size,
                      epochs=epochs, warmup_steps=c.warmup_steps, clip_norm=c.clip_norm, augment=c.augment,
@@ -130,12 +136,31 @@ def concurrency(cfg: Config, gpu: bool) -> int:
 
 
 def train_digest(cfg: Config, t: Trial, spec: TrainSpec) -> str:
-    """What the trained weights depend on: the spec, the pool, the weights file. Names the Ray Train run, so
-    an interrupted training resumes even if the evaluation sets changed meanwhile."""
+    """What the trained weights depend on: the spec, the pool, the workers that split the batches and their
+    threads and device (the same arithmetic gives the same bits), the weights file's content. Names the
+    Ray Train run, so an interrupted training resumes even if the evaluation sets changed meanwhile."""
+    c = cfg.cnn
     recipe = {"spec": spec.as_params(), "trial": [t.network, t.size, t.subset],
-              "pool": dataset_fingerprint(cfg, "train"), "cache_mb": cfg.cnn.cache_mb,
-              "weights": cfg.cnn.pretrained_weights if t.network == "alexnet_pretrained" else ""}
+              "pool": dataset_fingerprint(cfg, "train"), "cache_mb": c.cache_mb, "revision": CNN_REVISION,
+              "workers": [c.num_workers, c.cpus_per_worker, c.device],
+              "weights": file_digest(c.pretrained_weights) if t.network == "alexnet_pretrained" else ""}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+
+
+@functools.lru_cache(maxsize=8)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def file_digest(path: str) -> str:
+    """The content's digest (read once per size and modification time): a file replaced under the same
+    name is a new input, and the same file under another path is the same one."""
+    st = os.stat(path)
+    return _file_digest(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
 
 
 def trial_digest(cfg: Config, t: Trial, spec: TrainSpec) -> str:
@@ -327,6 +352,10 @@ def run_sweep(cfg: Config, run=None, progress=print, stop_after: int | None = No
                 records.append(meta)
                 m = meta["metrics"]
                 progress(f"  {t.key:28s} test {m['test_acc_all']:5.1f}%  ({meta['fit_seconds']:.0f} s)")
+    # in plan order, not in the order trainings happened to finish: a resumed sweep reports what an
+    # uninterrupted one does (the same rows in the same order, the same float sums)
+    order = {t.key: i for i, t in enumerate(trials)}
+    records.sort(key=lambda meta: order[meta["key"]])
     return {"records": records, "not_run": not_run, "settings": settings}
 
 
