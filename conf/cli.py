@@ -21,5 +21,18 @@ def parse_cli(argv: list[str] | None, doc: str, check: Callable[[Config], None] 
             check(cfg)
         return cfg
     except ConfigError as e:
-        print(f"error: {e}\n(run with --help for every key, its default and meaning)", file=sys.stderr)
-        raise SystemExit(2) from None
+        _exit(e)
+
+
+def checked(check: Callable, *args):
+    """check(*args), or exit 2 as parse_cli does: for a check that needs more than the config, e.g. the
+    resources of the Ray cluster just joined, still before any stage."""
+    try:
+        return check(*args)
+    except ConfigError as e:
+        _exit(e)
+
+
+def _exit(e: ConfigError):
+    print(f"error: {e}\n(run with --help for every key, its default and meaning)", file=sys.stderr)
+    raise SystemExit(2) from None

@@ -30,7 +30,7 @@ not such a state dict stops the flow at its command line.
 import sys
 import time
 
-from conf.cli import parse_cli
+from conf.cli import checked, parse_cli
 from tasks import cnn
 from tasks.runtime import init_ray
 from tasks.stimuli import ensure_datasets
@@ -40,6 +40,7 @@ from tasks.tracking import flow_run, ui_command
 def main(argv=None):
     cfg = parse_cli(argv, __doc__, cnn.plan)  # every config error before any compute
     init_ray(cfg.ray)
+    checked(cnn.use_gpu, cfg)  # cnn.device=gpu on a cluster without enough GPUs: before any stage
     t0 = time.perf_counter()
     ensure_datasets(cfg, ["train", *cnn.EVAL_SETS])
     with flow_run(cfg, "data_sweep") as run:

@@ -18,13 +18,13 @@ import time
 
 from conf.cli import parse_cli
 from tasks.experiment1 import run_experiment1
-from tasks.responses import check_responses
+from tasks.flowrun import check_ipe_inputs
 from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
 
 
 def main(argv=None):
-    cfg = parse_cli(argv, __doc__, check_responses)
+    cfg = parse_cli(argv, __doc__, check_ipe_inputs)
     init_ray(cfg.ray)
     t0 = time.perf_counter()
     with flow_run(cfg, "grid_sweep") as run:

@@ -18,7 +18,7 @@ import secrets
 import sys
 
 from conf.cli import parse_cli
-from tasks.human_design import build_design, db_path, load_images
+from tasks.human_design import build_design, check_datasets, db_path, load_images
 from tasks.responses import responses_path
 from tasks.stimuli import ensure_datasets
 
@@ -38,7 +38,7 @@ def _setup(cfg):
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     command = argv.pop(0) if argv and argv[0] in COMMANDS else None
-    cfg = parse_cli(argv, __doc__)
+    cfg = parse_cli(argv, __doc__, check_datasets)
     if command is None:
         print(f"error: name a command first: {' or '.join(COMMANDS)} (see --help)", file=sys.stderr)
         raise SystemExit(2)

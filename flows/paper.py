@@ -13,22 +13,24 @@ embedded), also artifacts of the MLflow parent run (experiment 'paper').
 import sys
 import time
 
-from conf.cli import parse_cli
+from conf.cli import checked, parse_cli
 from tasks import cnn
-from tasks.paper import run_paper
-from tasks.responses import check_responses
+from tasks.paper import check_report, run_paper
+from tasks.flowrun import check_ipe_inputs
 from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
 
 
 def check_inputs(cfg):
-    check_responses(cfg)
+    check_ipe_inputs(cfg)
     cnn.plan(cfg)
+    check_report(cfg)
 
 
 def main(argv=None):
     cfg = parse_cli(argv, __doc__, check_inputs)  # every config error before any compute
     init_ray(cfg.ray)
+    checked(cnn.use_gpu, cfg)  # cnn.device=gpu on a cluster without enough GPUs: before any stage
     t0 = time.perf_counter()
     with flow_run(cfg, "paper") as run:
         out = run_paper(cfg, run)

@@ -19,6 +19,10 @@ from ipe.silhouette import SilhouetteRenderer, pooled_offsets
 # Block pixels have max - min channel >= 84 (darkest shaded face) and floor and sky <= 8 in every
 # render measured (30 towers x 3 views x 64 and 128 px), so any threshold in between separates them.
 SATURATION_THRESHOLD = 40
+# Bumped whenever a change can alter any inferred number, so stored posteriors are not reused across it
+# (2: the likelihood in float32 windows and re-rendered per changed block, 41f5fc6, whose posteriors the
+# cache did not yet tell apart).
+REVISION = 2
 
 
 class ObservationError(ValueError):

@@ -5,11 +5,18 @@ from conf.cli import parse_cli
 from tasks.responses import check_responses
 from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
+from tasks.vision import check_vision
+
+
+def check_ipe_inputs(cfg) -> None:
+    """For parse_cli in the flows that run the IPE: the human-response file and the vision settings."""
+    check_responses(cfg)
+    check_vision(cfg)
 
 
 def report_flow(argv, doc: str, flow: str, work, report: str = "md") -> dict:
     """Runs work(cfg, run) under a parent run named `flow`; prints its report file and where things are."""
-    cfg = parse_cli(argv, doc, check_responses)
+    cfg = parse_cli(argv, doc, check_ipe_inputs)
     init_ray(cfg.ray)
     with flow_run(cfg, flow) as run:
         out = work(cfg, run)

@@ -53,19 +53,19 @@ def db_path(cfg: Config) -> Path:
     return Path(cfg.human.db) if cfg.human.db else human_dir(cfg) / "responses.sqlite"
 
 
-def _check(cfg: Config) -> None:
+def check_datasets(cfg: Config) -> None:
+    """For parse_cli (and build_design): the datasets participants see are test sets (a repeated one is
+    already a config error)."""
     h = cfg.human
     if not h.datasets:
         raise ConfigError("human.datasets: name at least one dataset (e.g. [test])")
     if "train" in h.datasets:
         raise ConfigError("human.datasets: 'train' is the CNN training pool, not a test set; choose test sets")
-    if len(set(h.datasets)) != len(h.datasets):
-        raise ConfigError(f"human.datasets: a dataset is named twice in {list(h.datasets)}")
 
 
 def build_design(cfg: Config) -> Design:
     """Groups and catch ids from the config and the datasets' scene ids (no pixels read)."""
-    _check(cfg)
+    check_datasets(cfg)
     scene_ids = []
     for name in cfg.human.datasets:
         scene_ids += read_dataset(cfg, name, ["scene_id"]).column("scene_id").to_pylist()

@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from conf import Config
+from conf import Config, ConfigError
 from tasks import cnn, store
 from tasks.experiment1 import run_experiment1
 from tasks.experiments34 import cnn_predictions, run_boundary, run_transfer
@@ -32,7 +32,20 @@ def calibration_text(cfg: Config) -> str:
     return text
 
 
+def check_report(cfg: Config) -> None:
+    """The report's Table 2 and Figure 4 read Experiment 1's grid at the chosen cell under the calibrated
+    force: without them their IPE rows would be missing, so that is a config error (before any work)."""
+    g = cfg.grid
+    if g.chosen_sigma not in g.sigma or g.chosen_phi not in g.phi:
+        raise ConfigError(f"grid.chosen_sigma ({g.chosen_sigma:g}) and grid.chosen_phi ({g.chosen_phi:g}) must be a cell "
+                          f"of the grid for the paper's Table 2: grid.sigma is {list(g.sigma)}, grid.phi {list(g.phi)}")
+    if "calibrated" not in g.forces:
+        raise ConfigError(f"grid.forces: the paper's Tables 2-4 use the calibrated force; add calibrated to "
+                          f"{list(g.forces)}")
+
+
 def run_paper(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
+    check_report(cfg)
     t0, timings = time.perf_counter(), {}
     exp1 = run_experiment1(cfg, run, progress)
     timings["experiment1_s"] = time.perf_counter() - t0

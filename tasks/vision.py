@@ -28,6 +28,7 @@ from ipe.camera import fixed_views
 from ipe.mh import MOVES
 from ipe.render import decode_png
 from ipe.seeding import rng_for
+from ipe.vision import REVISION as VISION_REVISION
 from ipe.vision import ObservationError, VisionParams, infer_towers, observation_from_rgb
 from tasks import store
 from tasks.runtime import init_ray
@@ -60,6 +61,12 @@ def _pool(cfg: Config) -> int:
         raise ConfigError(f"vision.resolution ({res}) must divide render.view_size ({size}): the views are "
                           "averaged over whole pixel blocks")
     return size // res
+
+
+def check_vision(cfg: Config) -> None:
+    """For parse_cli: the vision's settings, when the flow runs the full IPE (grid.models has ipe)."""
+    if "ipe" in cfg.grid.models:
+        vision_params(cfg)
 
 
 def vision_cameras(cfg: Config):
@@ -138,7 +145,8 @@ _infer_chunk_task = ray.remote(max_retries=3, num_returns=2)(infer_chunk)
 
 def vision_dir(cfg: Config, name: str) -> Path:
     digest = cfg.digest("vision", "render", "world")
-    return Path(cfg.data_root) / "vision" / name / f"{dataset_fingerprint(cfg, name)}-{digest}-s{cfg.seed}"
+    return (Path(cfg.data_root) / "vision" / name
+            / f"{dataset_fingerprint(cfg, name)}-{digest}-r{VISION_REVISION}-s{cfg.seed}")
 
 
 def _chunk_paths(folder: Path, a: int, b: int) -> tuple[Path, Path]:

@@ -1,0 +1,52 @@
+"""Settings that only a flow can judge (they depend on what it runs, or on the Ray cluster it joined)
+stop that flow with exit 2 and one `error:` line naming the key, before any stage writes anything."""
+import importlib
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "flows"))
+
+
+def run_flow(flow, argv, capsys):
+    main = importlib.import_module(flow).main
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    return capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flow, args, words", [
+    # the full IPE's vision averages each view over whole pixel blocks
+    ("grid_sweep", ["vision.resolution=50"], ["vision.resolution (50)", "render.view_size (128)"]),
+    ("boundary", ["vision.resolution=50"], ["vision.resolution (50)"]),
+    ("paper", ["vision.resolution=50"], ["vision.resolution (50)"]),
+    # the paper's Table 2 reads Experiment 1's grid at the chosen cell, under the calibrated force
+    ("paper", ["grid.sigma=[0,0.2]"], ["grid.chosen_sigma (0.1)", "grid.sigma is [0.0, 0.2]"]),
+    ("paper", ["grid.forces=[literal]"], ["grid.forces", "add calibrated"]),
+    # more data-parallel workers than a training set has batches would train on nothing
+    ("data_sweep", ["cnn.num_workers=5", "cnn.sizes=[100]"], ["cnn.num_workers: 5 workers", "at most 4"]),
+    # a GPU asked for on a cluster without one (the test session's Ray has CPUs only)
+    ("data_sweep", ["cnn.device=gpu"], ["cnn.device: 'gpu'", "the Ray cluster has 0"]),
+    ("paper", ["cnn.device=gpu"], ["cnn.device: 'gpu'"]),
+    ("human_experiment", ["export", "human.datasets=[train]"], ["human.datasets: 'train'"]),
+    ("human_experiment", [], ["name a command first: serve or export"]),
+])
+def test_a_setting_the_flow_cannot_run_stops_it_before_any_work(flow, args, words, tmp_path, ray_session, capsys):
+    root = tmp_path / "data"
+    command = args[:1] if args[:1] == ["export"] else []
+    err = run_flow(flow, [*command, f"data_root={root}", *args[len(command):]], capsys)
+    assert err.startswith("error: ")
+    for w in words:
+        assert w in err
+    assert not root.exists()  # no stimuli, no stage, no MLflow store
+
+
+def test_the_same_vision_setting_is_fine_where_no_vision_runs(tmp_path, ray_session, capsys):
+    """The perfect-perception IPE alone never runs the vision: its resolution is not its business."""
+    from conf.cli import parse_cli
+    from tasks.flowrun import check_ipe_inputs
+    cfg = parse_cli([f"data_root={tmp_path}", "vision.resolution=50", "grid.models=[ipe_perfect]"], "", check_ipe_inputs)
+    assert cfg.vision.resolution == 50
