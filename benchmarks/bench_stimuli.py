@@ -23,6 +23,7 @@ from ipe.render import TowerRenderer
 from ipe.scenes import make_scene
 from tasks.runtime import init_ray
 from tasks.stimuli import camera_distribution, dataset_dir, dataset_specs, ensure_datasets, write_shard
+from tasks.store import write_json
 
 
 def bare_render(renderer, scenes, cfg) -> float:
@@ -105,8 +106,7 @@ def main():
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(json.dumps(result, indent=2))
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    write_json(result, Path(args.out))  # atomic: project_paper.py reads it
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import pyarrow as pa
@@ -54,7 +55,17 @@ def read_json(path: Path):
         return json.load(f)
 
 
-def remove_temporaries(folder: Path) -> None:
-    """Leftovers of a killed write: never trusted, safe to delete."""
+# A temporary untouched for this long is a killed write's leftover; a younger one may be another run's
+# write in flight on the same data root (a scheduled run beside a manual one), which deleting would crash.
+STALE_TMP_S = 3600.0
+
+
+def remove_temporaries(folder: Path, older_than_s: float = STALE_TMP_S) -> None:
+    """Leftovers of killed writes: never trusted (no reader looks at them), deleted once stale."""
+    now = time.time()
     for p in Path(folder).glob(".*.tmp"):
-        p.unlink(missing_ok=True)
+        try:
+            if now - p.stat().st_mtime > older_than_s:
+                p.unlink()
+        except FileNotFoundError:  # renamed into place or removed meanwhile
+            pass

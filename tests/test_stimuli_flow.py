@@ -1,6 +1,8 @@
 """make_stimuli end to end on real Ray, writing real Parquet that is read back and checked."""
 import json
+import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -99,13 +101,17 @@ def test_a_killed_run_resumes_and_gives_identical_data(made, tmp_path):
     (folder / "_manifest.json").write_text(json.dumps({**manifest, "complete": False}))
     kept_mtime = kept.stat().st_mtime_ns
     victim.unlink()
-    (folder / f".{victim.name}.abc.tmp").write_bytes(b"PAR1 half")
+    leftover, in_flight = folder / f".{victim.name}.abc.tmp", folder / f".{kept.name}.xyz.tmp"
+    leftover.write_bytes(b"PAR1 half")
+    os.utime(leftover, (time.time() - 2 * 3600,) * 2)  # a killed run's, two hours ago
+    in_flight.write_bytes(b"PAR1 another run writing now")
     with pytest.raises(FileNotFoundError, match="incomplete"):
         read_dataset(cfg, "train")  # nobody trusts an incomplete dataset
     ensure_datasets(cfg, progress=False)
     assert read_dataset(cfg, "train").equals(reference)
     assert kept.stat().st_mtime_ns == kept_mtime  # only the missing shard was rendered
-    assert not list(folder.glob(".*.tmp"))
+    # the stale leftover is gone; a fresh one may be another run's write in flight, so it stays
+    assert list(folder.glob(".*.tmp")) == [in_flight]
 
 
 def test_growing_a_dataset_keeps_its_first_scenes(tmp_path, ray_session):
