@@ -77,6 +77,33 @@ def test_alexnet_loads_a_torchvision_state_dict_but_its_head(tmp_path):
     assert LeNet(64)(torch.zeros(2, 3, 64, 64)).shape == (2, 2)
 
 
+def test_pretrained_alexnet_fine_tunes_from_the_file_on_ray_train(data_root, tmp_path):
+    """The worker loads the named file: after a few SGD steps the conv weights are still the file's, nearly,
+    with a new two-way head. The training is keyed by the file's content, not its name."""
+    g = torch.Generator().manual_seed(1)
+    imagenet = {k: 0.01 * torch.randn(s, generator=g) for k, s in TORCHVISION_ALEXNET.items()}
+    weights = tmp_path / "alexnet.pth"
+    torch.save(imagenet, weights)
+    args = ["cnn.networks=[alexnet_pretrained]", "cnn.sizes=[100]", "cnn.alexnet_size=63", "cnn.epochs=1",
+            "cnn.min_steps=0", "cnn.warmup_steps=2", "cnn.batch_size=32"]
+    cfg = cfg_for(data_root, *args, f"cnn.pretrained_weights={weights}")
+    t = tcnn.Trial("alexnet_pretrained", 100, 0)
+    rec = tcnn.fit_trial(cfg, t, gpu=False)
+    assert [h["epoch"] for h in rec["history"]] == [0] and rec["predictions"].num_rows == 200 + 5 * 4 + 2 * 6
+    w = rec["weights"]
+    assert w["classifier.6.weight"].shape == (2, 4096)
+    for k in ("features.0.weight", "classifier.1.weight"):
+        moved = (w[k] - imagenet[k]).abs().max().item()
+        assert 0 < moved < 0.01, (k, moved)  # fine-tuned from the file (a fresh init is ~0.1 away), and trained
+    digest = tcnn.train_digest(cfg, t, tcnn.train_spec(cfg, t))
+    moved_file = tmp_path / "elsewhere.pth"
+    weights.rename(moved_file)
+    same = cfg_for(data_root, *args, f"cnn.pretrained_weights={moved_file}")
+    assert tcnn.train_digest(same, t, tcnn.train_spec(same, t)) == digest  # the same file under another name
+    torch.save(dict(imagenet, **{"features.0.bias": torch.ones(64)}), moved_file)
+    assert tcnn.train_digest(same, t, tcnn.train_spec(same, t)) != digest  # replaced: a new training
+
+
 def test_config_errors_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match=r"cnn.sizes\[1\]"):
         tcnn.sizes(cfg_for(tmp_path, "cnn.sizes=[100,5000]"))
@@ -198,6 +225,27 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     assert len(again) == 2 * len(runs)
     relogged = [r for r in again if r.info.run_id not in {x.info.run_id for x in runs} and r.info.run_name == lenet.info.run_name]
     assert len(relogged) == 1 and relogged[0].data.tags["reused"] == "true" and lenet.data.tags["reused"] == "false"
+
+
+def test_a_diverging_training_stops_the_sweep_with_its_error(data_root, tmp_path, monkeypatch):
+    """A NaN loss is an error that reaches the user, never a silently recorded model: the flow raises with
+    the worker's message, its MLflow parent run ends FAILED and no training record is written."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = [f"data_root={data_root}", *STIMULI, "cnn.networks=[lenet]", "cnn.sizes=[100]", "cnn.lenet_size=32",
+            "cnn.epochs=1", "cnn.min_steps=0", "cnn.warmup_steps=0", "cnn.clip_norm=0", "cnn.lr_lenet=1e12",
+            f"tracking.uri={uri}"]
+    with pytest.raises(Exception) as failed:
+        data_sweep.main(args)
+    assert "lenet: loss is " in str(failed.value) and "lower the lr" in str(failed.value)
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("data_sweep").experiment_id])
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    assert len(parents) == 1 and parents[0].info.status == "FAILED"
+    assert not [r for r in runs if r.data.tags.get("status") == "finished"]
+    cfg = cfg_for(data_root, *args[1 + len(STIMULI):])
+    t = tcnn.plan(cfg)[0][0]
+    meta_path, _ = tcnn.trial_paths(cfg, t, tcnn.trial_digest(cfg, t, tcnn.train_spec(cfg, t)))
+    assert not meta_path.exists()
 
 
 @pytest.mark.parametrize("flow", ["data_sweep", "paper"])
