@@ -159,7 +159,7 @@ def test_reversible_jump_matches_exact_posterior(proposals):
     for k in ns[:3]:  # the well-populated ones
         sel = res.n == k
         np.testing.assert_allclose(res.X[sel][:, 1:k].mean(0), mean[k], atol=0.03)
-    assert (res.proposed > 0).all() or not (res.proposed[:, 3] == 0).all()
+    assert (res.proposed.sum(0) > 0).all()  # every one of the four moves was proposed
 
 
 @pytest.mark.parametrize("weights", [(1, 0, 0), (0, 1, 0)], ids=["move_block", "move_above"])
@@ -274,4 +274,9 @@ def test_ray_chunks_match_in_process_and_feed_the_physics(renderer, ray_session)
     assert [sid for sid, _ in inputs] == ["s0", "s1", "s2"]
     for sid, towers in inputs:
         assert len(towers) == 20 and all(len(bx) == len(by) >= 2 for bx, by in towers)
-    assert all(np.array_equal(a[0], b[0]) for a, b in zip(inputs[0][1], physics_scenes(local[0])[0][1]))
+    # the 20 towers a scene's runs start from do not depend on the order the samples' rows arrive in
+    # (chunks finish in any order)
+    again = physics_scenes(remote[0].take(np.random.default_rng(0).permutation(remote[0].num_rows)))
+    assert [sid for sid, _ in again] == [sid for sid, _ in inputs]
+    for (_, ours), (_, theirs) in zip(inputs, again):
+        assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(ours, theirs))
