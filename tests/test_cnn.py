@@ -227,6 +227,16 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     assert len(relogged) == 1 and relogged[0].data.tags["reused"] == "true" and lenet.data.tags["reused"] == "false"
 
 
+def test_experiments_3_and_4_say_which_cnns_are_not_trained_yet(data_root):
+    from tasks.experiments34 import cnn_predictions
+    cfg = cfg_for(data_root, "cnn.networks=[lenet,alexnet_pretrained]", "cnn.sizes=[100]", "cnn.subsets=2")
+    table, missing = cnn_predictions(cfg)
+    assert table is None
+    assert set(missing) == {"lenet-n100-s0", "lenet-n100-s1", "alexnet_pretrained"}
+    assert missing["lenet-n100-s0"].startswith("not trained yet: run flows/data_sweep.py")
+    assert "cnn.pretrained_weights" in missing["alexnet_pretrained"]
+
+
 def test_a_diverging_training_stops_the_sweep_with_its_error(data_root, tmp_path, monkeypatch):
     """A NaN loss is an error that reaches the user, never a silently recorded model: the flow raises with
     the worker's message, its MLflow parent run ends FAILED and no training record is written."""
