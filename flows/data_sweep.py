@@ -39,7 +39,7 @@ from tasks.tracking import flow_run, ui_command
 
 def main(argv=None):
     cfg = parse_cli(argv, __doc__, cnn.plan)  # every config error before any compute
-    init_ray(cfg.ray)
+    checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     checked(cnn.use_gpu, cfg)  # cnn.device=gpu on a cluster without enough GPUs: before any stage
     t0 = time.perf_counter()
     ensure_datasets(cfg, ["train", *cnn.EVAL_SETS])

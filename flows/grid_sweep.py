@@ -16,7 +16,7 @@ added sigma computes only its cells, and a killed run picks up where it stopped.
 import sys
 import time
 
-from conf.cli import parse_cli
+from conf.cli import checked, parse_cli
 from tasks.experiment1 import run_experiment1
 from tasks.flowrun import check_ipe_inputs
 from tasks.runtime import init_ray
@@ -25,7 +25,7 @@ from tasks.tracking import flow_run, ui_command
 
 def main(argv=None):
     cfg = parse_cli(argv, __doc__, check_ipe_inputs)
-    init_ray(cfg.ray)
+    checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     t0 = time.perf_counter()
     with flow_run(cfg, "grid_sweep") as run:
         out = run_experiment1(cfg, run)

@@ -17,7 +17,7 @@ docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
 import secrets
 import sys
 
-from conf.cli import parse_cli
+from conf.cli import checked, parse_cli
 from tasks.human_design import build_design, check_datasets, db_path, load_images
 from tasks.responses import responses_path
 from tasks.stimuli import ensure_datasets
@@ -30,7 +30,7 @@ def _setup(cfg):
         return build_design(cfg)
     except FileNotFoundError:  # stimuli not made yet: make them (Ray only when there is work)
         from tasks.runtime import init_ray
-        init_ray(cfg.ray)
+        checked(init_ray, cfg.ray)
         ensure_datasets(cfg, list(cfg.human.datasets))
         return build_design(cfg)
 

@@ -12,14 +12,14 @@ transfer3/5 (Experiment 4). A rerun reuses every finished shard; a killed run re
 import sys
 import time
 
-from conf.cli import parse_cli
+from conf.cli import checked, parse_cli
 from tasks.runtime import init_ray
 from tasks.stimuli import dataset_dir, ensure_datasets
 
 
 def main(argv=None):
     cfg = parse_cli(argv, __doc__)
-    init_ray(cfg.ray)
+    checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     t0 = time.perf_counter()
     manifests = ensure_datasets(cfg)
     for name, m in manifests.items():

@@ -29,7 +29,7 @@ def check_inputs(cfg):
 
 def main(argv=None):
     cfg = parse_cli(argv, __doc__, check_inputs)  # every config error before any compute
-    init_ray(cfg.ray)
+    checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     checked(cnn.use_gpu, cfg)  # cnn.device=gpu on a cluster without enough GPUs: before any stage
     t0 = time.perf_counter()
     with flow_run(cfg, "paper") as run:

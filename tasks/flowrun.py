@@ -1,7 +1,7 @@
 """The body shared by the report-writing flows: parse, start Ray, one MLflow parent run, print."""
 from __future__ import annotations
 
-from conf.cli import parse_cli
+from conf.cli import checked, parse_cli
 from tasks.responses import check_responses
 from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
@@ -17,7 +17,7 @@ def check_ipe_inputs(cfg) -> None:
 def report_flow(argv, doc: str, flow: str, work, report: str = "md") -> dict:
     """Runs work(cfg, run) under a parent run named `flow`; prints its report file and where things are."""
     cfg = parse_cli(argv, doc, check_ipe_inputs)
-    init_ray(cfg.ray)
+    checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     with flow_run(cfg, flow) as run:
         out = work(cfg, run)
     print(out["files"][report].read_text())

@@ -2,21 +2,45 @@
 from __future__ import annotations
 
 import os
+import socket
 
 import ray
 
+from conf import ConfigError
+
+CONNECT_TIMEOUT_S = 5.0
+
 
 def init_ray(ray_conf) -> None:
-    """Join `ray.address` (or RAY_ADDRESS), else start a local Ray with `ray.num_cpus` CPUs (0 = all)."""
+    """Join `ray.address` (or RAY_ADDRESS), else start a local Ray with `ray.num_cpus` CPUs (0 = all).
+
+    An address nobody answers is a ConfigError naming the setting, within seconds: ray.init alone keeps
+    retrying such an address for minutes (measured: over 2 min for 127.0.0.1:1)."""
     if ray.is_initialized():
         return
     address = ray_conf.address or os.environ.get("RAY_ADDRESS") or None
-    if address:
-        try:
-            ray.init(address=address)
-        except ConnectionError as e:  # name the setting, not only Ray's internals
-            source = "ray.address" if ray_conf.address else "RAY_ADDRESS"
-            raise ConnectionError(f"{source}={address}: no Ray cluster answered ({e}); leave ray.address "
-                                  "and RAY_ADDRESS empty to start a local Ray") from None
-    else:
+    if not address:
         ray.init(num_cpus=ray_conf.num_cpus or None, include_dashboard=False)
+        return
+    source = "ray.address" if ray_conf.address else "RAY_ADDRESS"
+    hint = "; leave ray.address and RAY_ADDRESS empty to start a local Ray"
+    why = _unreachable(address)
+    if why:
+        raise ConfigError(f"{source}={address}: no Ray cluster answered ({why}){hint}")
+    try:
+        ray.init(address=address)
+    except ConnectionError as e:  # e.g. 'auto' with no cluster running: name the setting, not only Ray's internals
+        raise ConfigError(f"{source}={address}: no Ray cluster answered ({e}){hint}") from None
+
+
+def _unreachable(address: str) -> str | None:
+    """Why host:port (or ray://host:port) takes no TCP connection, or None if it does or the address is
+    another form ('auto', which Ray looks up itself)."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return None
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as e:
+        return f"{host}:{port}: {e.strerror or e}"
+    return None

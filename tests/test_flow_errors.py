@@ -50,3 +50,16 @@ def test_the_same_vision_setting_is_fine_where_no_vision_runs(tmp_path, ray_sess
     from tasks.flowrun import check_ipe_inputs
     cfg = parse_cli([f"data_root={tmp_path}", "vision.resolution=50", "grid.models=[ipe_perfect]"], "", check_ipe_inputs)
     assert cfg.vision.resolution == 50
+
+
+def test_an_unreachable_ray_address_stops_the_flow_within_seconds(tmp_path):
+    """ray.init alone retries an address nobody answers for minutes; the flow says which setting is wrong.
+    A subprocess: in this one, Ray is already running and a flow would use it."""
+    import subprocess
+    root = tmp_path / "data"
+    out = subprocess.run([sys.executable, "flows/grid_sweep.py", f"data_root={root}", "ray.address=127.0.0.1:1"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert "error: ray.address=127.0.0.1:1: no Ray cluster answered" in out.stderr
+    assert "leave ray.address and RAY_ADDRESS empty" in out.stderr
+    assert not root.exists()
