@@ -4,6 +4,8 @@
 # The data root must be storage every node shares; MLflow: pass tracking.uri=http://mlflow:5000.
 # --working-dir ships this checkout as the job's working directory (conf/, ipe/, tasks/ import from
 # it); the cluster's Python must already have the project's dependencies (pip install -e . there).
+# Ray's heads ask for a token: give this machine the cluster's (RAY_AUTH_TOKEN, or ~/.ray/auth_token).
+# tests/test_schedule.py runs this script against a local head.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ray job submit --address "${RAY_DASHBOARD:?set RAY_DASHBOARD, e.g. http://head:8265}" --working-dir . \

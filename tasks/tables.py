@@ -1,4 +1,6 @@
-"""Tables and figures beside the paper's published numbers (../shared/reference/zhang2016_results.json)."""
+"""Tables and figures beside the paper's published numbers (conf/zhang2016_results.json, a copy of
+../shared/reference/zhang2016_results.json that travels with the code: a Ray job's working directory,
+an installed package)."""
 from __future__ import annotations
 
 import csv
@@ -13,14 +15,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
+PUBLISHED = ROOT / "conf" / "zhang2016_results.json"
+
+
 def published_results() -> dict:
-    """The paper's numbers: PUBLISHED_RESULTS if set, else shared/reference beside or inside the checkout."""
-    candidates = [os.environ.get("PUBLISHED_RESULTS", ""), ROOT / "shared" / "reference" / "zhang2016_results.json",
-                  ROOT.parent / "shared" / "reference" / "zhang2016_results.json"]
-    for c in candidates:
-        if c and Path(c).exists():
-            return json.loads(Path(c).read_text())
-    raise FileNotFoundError("zhang2016_results.json not found: set PUBLISHED_RESULTS to its path")
+    """The paper's numbers: the file PUBLISHED_RESULTS names, else the copy in conf/."""
+    path = Path(os.environ.get("PUBLISHED_RESULTS") or PUBLISHED)
+    if not path.is_file():
+        raise FileNotFoundError(f"PUBLISHED_RESULTS: {path} does not exist (unset it to use {PUBLISHED})")
+    return json.loads(path.read_text())
 
 
 def published_table1() -> dict[tuple[float, float], float]:

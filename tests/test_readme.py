@@ -39,3 +39,16 @@ def test_schedule_pieces_run_the_grid_sweep_tagged_as_scheduled():
     from conf import config_from_argv
     keys = [a for a in entry.split() if "=" in a and not a.startswith("data_root=/shared")]
     config_from_argv(keys)
+
+
+def test_the_published_numbers_travel_with_the_code():
+    """conf/ holds the copy every table reads (a Ray job's working directory has no ../shared); it is the
+    reference file, byte for byte, wherever that is present."""
+    import json
+    from tasks.tables import PUBLISHED, published_results
+    assert PUBLISHED.parent == ROOT / "conf"
+    shared = ROOT.parent / "shared" / "reference" / "zhang2016_results.json"
+    if shared.exists():
+        assert PUBLISHED.read_bytes() == shared.read_bytes()
+    assert published_results() == json.loads(PUBLISHED.read_text())
+    assert published_results()["table1_ipe_grid"]["sigma"] == [0, 0.05, 0.1, 0.15, 0.2]

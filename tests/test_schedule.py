@@ -1,0 +1,73 @@
+"""The cluster schedule piece for real: schedule/ray_job_submit.sh submits the grid sweep, through a Ray
+head's dashboard, to that cluster; the job finishes and its MLflow run is tagged as scheduled."""
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import pyarrow.parquet as pq
+from mlflow.tracking import MlflowClient
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["stimuli.n_test=6", "stimuli.datasets=[test]", "render.image_size=64", "render.view_size=64",
+        "grid.sigma=[0,0.1]", "grid.phi=[0,40]", "physics.n_runs=3", "physics.force_scale=350",
+        "physics.scenes_per_task=2", "vision.steps=300", "vision.burn_in=150", "vision.anneal_steps=100",
+        "vision.thin=10", "vision.scenes_per_task=3"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
+    venv_bin = str(Path(sys.executable).parent)
+    # Ray 2.60's heads ask for a token by default; a throwaway local head needs none
+    env = dict(os.environ, RAY_AUTH_MODE="disabled", PATH=venv_bin + os.pathsep + os.environ["PATH"])
+    env.pop("RAY_ADDRESS", None)
+    dashboard = free_port()
+    ports = {"port": free_port(), "dashboard-port": dashboard, "dashboard-agent-listen-port": free_port(),
+             "dashboard-agent-grpc-port": free_port(), "metrics-export-port": free_port(),
+             "runtime-env-agent-port": free_port(), "ray-client-server-port": free_port()}
+    # a head of its own (own ports and temp dir; the test session's Ray is untouched), killed with its group;
+    # a short temp dir: Ray's socket paths must fit in 107 characters
+    temp = tempfile.mkdtemp(prefix="rayh-", dir="/tmp")
+    head = subprocess.Popen([str(Path(venv_bin) / "ray"), "start", "--head", "--block", "--num-cpus=2",
+                             "--include-dashboard=true", "--dashboard-host=127.0.0.1", "--disable-usage-stats",
+                             f"--temp-dir={temp}", *[f"--{k}={v}" for k, v in ports.items()]],
+                            env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while True:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{dashboard}/api/version", timeout=2)
+                break
+            except OSError:
+                assert time.time() < deadline and head.poll() is None, "the Ray head did not start"
+                time.sleep(0.5)
+        data = tmp_path / "shared"
+        job = subprocess.run(["bash", "schedule/ray_job_submit.sh", *TINY], cwd=ROOT, capture_output=True, text=True,
+                             env=dict(env, RAY_DASHBOARD=f"http://127.0.0.1:{dashboard}", DATA_ROOT=str(data)),
+                             timeout=600)
+        assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
+        assert "succeeded" in job.stdout + job.stderr
+    finally:
+        if head.poll() is None:
+            os.killpg(head.pid, signal.SIGKILL)
+        head.wait()
+        shutil.rmtree(temp, ignore_errors=True)
+    client = MlflowClient(f"sqlite:///{data / 'mlflow.db'}")
+    runs = client.search_runs([client.get_experiment_by_name("grid_sweep").experiment_id],
+                              "tags.trigger = 'scheduled'")
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    assert parents[0].data.params["profile"] == "paper" and parents[0].data.params["stimuli.n_test"] == "6"
+    report = next((data / "reports" / "grid_sweep").iterdir())
+    assert pq.read_table(report / "predictions.parquet").num_rows == 2 * 2 * 4 * 6
