@@ -13,8 +13,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
 PUBLISHED = ROOT / "conf" / "zhang2016_results.json"
 
 
