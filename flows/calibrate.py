@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from conf import ConfigError, config_from_argv, help_text  # noqa: E402
+from conf.cli import checked  # noqa: E402
 from tasks import store  # noqa: E402
 from tasks.physics import perfect_scenes, sweep, test_geometry  # noqa: E402
 from tasks.tables import published_results  # noqa: E402
@@ -190,8 +191,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main(sys.argv[1:]))
-    except ConfigError as e:  # exit 2 with one line, as every flow's command line does (conf/cli.py)
-        print(f"error: {e}\n(run with --help for every key, its default and meaning)", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(checked(main, sys.argv[1:]))  # a ConfigError: exit 2 with one line, as every flow's command line

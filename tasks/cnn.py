@@ -73,7 +73,7 @@ def sizes(cfg: Config) -> list[int]:
         if batches_per_worker(int(s), cfg.cnn.batch_size, cfg.cnn.num_workers) < 1:
             raise ConfigError(f"cnn.num_workers: {cfg.cnn.num_workers} workers leave no SGD step to each for a training "
                               f"set of {int(s)} (cnn.sizes[{i}]) in batches of {cfg.cnn.batch_size} (cnn.batch_size); "
-                              f"use at most {-(-int(s) // cfg.cnn.batch_size)} workers")
+                              f"use at most {batches_per_worker(int(s), cfg.cnn.batch_size)} workers")
         out.append(int(s))
     return sorted(out)  # a size listed twice is a config error already
 

@@ -17,15 +17,13 @@ from tasks.grid import cell_name, run_grid, stage_dir
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
 from tasks.stimuli import dataset_fingerprint, ensure_datasets, read_dataset
 from tasks.tracking import tracking_uri
+from helpers import TINY_GRID
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "flows"))
 import grid_sweep  # noqa: E402
 
-TINY = ["stimuli.n_test=6", "stimuli.datasets=[test]", "render.image_size=64", "render.view_size=64",
-        "grid.sigma=[0,0.1]", "grid.phi=[0,40]", "physics.n_runs=3", "physics.force_scale=350",
-        "physics.scenes_per_task=2", "vision.steps=300", "vision.burn_in=150", "vision.anneal_steps=100",
-        "vision.thin=10", "vision.scenes_per_task=3"]
+TINY = TINY_GRID
 
 
 def cells_of(root, cfg, model, scale):

@@ -3,7 +3,6 @@ Playwright) completes a group as a participant would, then the export's counts a
 server's refusals are checked over real HTTP. CI needs `apt-get install -y chromium`."""
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from tasks.human_export import summary_path
 from tasks.responses import read_responses
 from tasks.human_store import ResponseStore
 from tasks.stimuli import ensure_datasets, read_dataset
+from helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "flows"))
@@ -31,12 +31,6 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
 ADMIN = "test-admin-token-123"
 SMALL = ["stimuli.datasets=[test]", "stimuli.n_test=10", "stimuli.chunk_size=10", "render.image_size=64",
          "render.view_size=32", f"human.admin_token={ADMIN}"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@ head's dashboard, to that cluster; the job finishes and its MLflow run is tagged
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -14,17 +13,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from mlflow.tracking import MlflowClient
 
+from helpers import TINY_GRID, free_port
+
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["stimuli.n_test=6", "stimuli.datasets=[test]", "render.image_size=64", "render.view_size=64",
-        "grid.sigma=[0,0.1]", "grid.phi=[0,40]", "physics.n_runs=3", "physics.force_scale=350",
-        "physics.scenes_per_task=2", "vision.steps=300", "vision.burn_in=150", "vision.anneal_steps=100",
-        "vision.thin=10", "vision.scenes_per_task=3"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
@@ -53,7 +44,7 @@ def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
                 assert time.time() < deadline and head.poll() is None, "the Ray head did not start"
                 time.sleep(0.5)
         data = tmp_path / "shared"
-        job = subprocess.run(["bash", "schedule/ray_job_submit.sh", *TINY], cwd=ROOT, capture_output=True, text=True,
+        job = subprocess.run(["bash", "schedule/ray_job_submit.sh", *TINY_GRID], cwd=ROOT, capture_output=True, text=True,
                              env=dict(env, RAY_DASHBOARD=f"http://127.0.0.1:{dashboard}", DATA_ROOT=str(data)),
                              timeout=600)
         assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
