@@ -71,22 +71,28 @@ class SilhouetteRenderer:
         v = (1.0 - clip[..., 1] / clip[..., 3]) * (self.width / 2)
         return u.min(1), u.max(1), v.min(1), v.max(1)
 
-    def window_size(self, x, y, level) -> int:
-        """The window side that holds every one of these blocks uncut."""
+    def pixel_boxes(self, x, y, level) -> np.ndarray:
+        """(K, V, 4) int: rows r0:r1 and columns c0:c1 (clipped to the image) of the pixels whose sample
+        points lie in each block's projected bounding box, so every pixel the block covers. A block's
+        box depends on that block alone."""
         umin, umax, vmin, vmax = self._pixel_boxes(x, y, level)
-        c = np.floor(umax - self.col_offset) - np.ceil(umin - self.col_offset)
-        r = np.floor(vmax - self.row_offset) - np.ceil(vmin - self.row_offset)
-        return int(min(self.width, max(1, c.max() + 1, r.max() + 1)))
+        W, co, ro = self.width, self.col_offset, self.row_offset
+        box = np.stack([np.ceil(vmin - ro), np.floor(vmax - ro) + 1, np.ceil(umin - co), np.floor(umax - co) + 1], -1)
+        return np.clip(box, 0, W).astype(int)
 
-    def render_windows(self, x, y, level, S: int):
-        """Single blocks (K,) at (x, y, level) in every view, each inside an S x S window that starts
-        at its bounding box (kept inside the image): hits (K, V, S, S) bool, rows (K, V, S) and
-        cols (K, V, S) of the window's pixels."""
+    @staticmethod
+    def window_size(boxes: np.ndarray) -> int:
+        """The window side that holds every one of these boxes (pixel_boxes) uncut."""
+        if not boxes.size:
+            return 1
+        return int(max(1, (boxes[..., 1] - boxes[..., 0]).max(), (boxes[..., 3] - boxes[..., 2]).max()))
+
+    def render_windows(self, x, y, level, S: int, boxes: np.ndarray):
+        """Single blocks (K,) at (x, y, level) in every view, with their pixel_boxes, each inside an
+        S x S window that starts at its box (kept inside the image): hits (K, V, S, S) bool, rows
+        (K, V, S) and cols (K, V, S) of the window's pixels."""
         W = self.width
-        umin, umax, vmin, vmax = self._pixel_boxes(x, y, level)
-        # first pixel whose sample point lies inside the bounding box
-        c0 = np.clip(np.ceil(umin - self.col_offset).astype(int), 0, W - S)
-        r0 = np.clip(np.ceil(vmin - self.row_offset).astype(int), 0, W - S)
+        r0, c0 = np.minimum(boxes[..., 0], W - S), np.minimum(boxes[..., 2], W - S)
         ar = np.arange(S)
         rows, cols = r0[..., None] + ar, c0[..., None] + ar  # (K, V, S)
         vi = np.arange(self.n_views)[None, :, None]
@@ -114,22 +120,21 @@ class SilhouetteRenderer:
     def render(self, bx, by, n_blocks) -> np.ndarray:
         """Masks (B, V, W, W) bool of towers bx, by (B, M) of which the first n_blocks (B,) exist.
 
-        Afterwards `extent` = (row_lo, row_hi, col_lo, col_hi): no mask pixel of the batch lies
-        outside rows row_lo:row_hi and columns col_lo:col_hi (the likelihood blurs only that crop)."""
+        Afterwards `boxes` holds the pixel_boxes (K, V, 4) of the existing blocks in np.nonzero order of
+        (tower, level) (the likelihood blurs only a tower's boxes)."""
         bx, by = np.atleast_2d(np.asarray(bx, float)), np.atleast_2d(np.asarray(by, float))
         n_blocks = np.broadcast_to(np.asarray(n_blocks), bx.shape[:1])
         B, M = bx.shape
         W = self.width
         out = np.zeros((B, self.n_views, W, W), bool)
         tower, level = np.nonzero(np.arange(M)[None, :] < n_blocks[:, None])  # the blocks that exist
-        self.extent = (0, 0, 0, 0)
+        self.boxes = np.zeros((0, self.n_views, 4), int)
         if not len(tower):
             return out
         x, y = bx[tower, level], by[tower, level]
-        S = self.window_size(x, y, level)  # one size for the batch: the largest box, none cut
-        hit, rows, cols = self.render_windows(x, y, level, S)
-        self.extent = (int(rows[..., 0].min()), int(rows[..., -1].max()) + 1,
-                       int(cols[..., 0].min()), int(cols[..., -1].max()) + 1)
+        self.boxes = self.pixel_boxes(x, y, level)
+        S = self.window_size(self.boxes)  # one size for the batch: the largest box, none cut
+        hit, rows, cols = self.render_windows(x, y, level, S, self.boxes)
         # windows of one image may overlap, so hits are set, never or-ed in place
         out.reshape(-1)[self.flat_index(tower, rows, cols)[hit]] = True
         return out

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from ipe.camera import Camera
 from ipe.mh import ChainResult, Proposals, TowerPrior, run_chains
@@ -19,10 +20,13 @@ from ipe.silhouette import SilhouetteRenderer, pooled_offsets
 # Block pixels have max - min channel >= 84 (darkest shaded face) and floor and sky <= 8 in every
 # render measured (30 towers x 3 views x 64 and 128 px), so any threshold in between separates them.
 SATURATION_THRESHOLD = 40
+# A hypothesis' crop side is rounded up to a multiple of this (px), so chains of one rounded shape
+# share a batched matmul; larger: fewer, bigger matmuls.
+CROP_QUANTUM = 8
 # Bumped whenever a change can alter any inferred number, so stored posteriors are not reused across it
 # (2: the likelihood in float32 windows and re-rendered per changed block, 41f5fc6, whose posteriors the
-# cache did not yet tell apart).
-REVISION = 2
+# cache did not yet tell apart; 3: each chain's crop its own, not the batch's, and float64 sums).
+REVISION = 3
 
 
 class ObservationError(ValueError):
@@ -91,7 +95,8 @@ class TowerLikelihood:
     Incremental: it keeps each chain's current tower (the last accepted state, see `accept`) as
     per-block windows and per-pixel block counts, so a proposal re-renders only the blocks that
     differ from it (one for move_block and birth, none for death) and the union is count > 0.
-    `full(X, n)` renders from scratch; the two agree exactly (tested)."""
+    `full(X, n)` renders from scratch; the two agree exactly (tested). Chain c's number depends on
+    chain c alone, not on the batch it runs in (tested)."""
 
     def __init__(self, renderer: SilhouetteRenderer, observations: np.ndarray, blur_sigma: float,
                  pixel_sd: float, max_blocks: int = 6):
@@ -107,6 +112,14 @@ class TowerLikelihood:
         sq = (self.obs_blur.astype(np.float64) ** 2).sum(1)
         self._integral = np.zeros((sq.shape[0], sq.shape[1] + 1, sq.shape[2] + 1))
         self._integral[:, 1:, 1:] = sq.cumsum(1).cumsum(2)
+        # K and obs_blur padded by the kernel's reach with zeros (rows/columns outside the image), so a
+        # crop's blur has one shape wherever the crop lies and the padding adds exact zeros
+        h, W = self.half, renderer.width
+        self._K_pad = np.zeros((W + 2 * h, W), np.float32)
+        self._K_pad[h:h + W] = self.K
+        self._obs_pad = np.zeros(obs.shape[:2] + (W + 2 * h, W + 2 * h), np.float32)
+        self._obs_pad[:, :, h:h + W, h:h + W] = self.obs_blur
+        self._window_views: dict = {}
         # One window side for every cached block: grown (and the cache re-rendered) whenever a
         # proposal needs a larger one, so no block is ever cut and windows stay tight.
         self.S = 1
@@ -115,29 +128,64 @@ class TowerLikelihood:
         self.hits = np.zeros((C, max_blocks, V, S, S), bool)
         self.rows = np.zeros((C, max_blocks, V, S), int)
         self.cols = np.zeros((C, max_blocks, V, S), int)
+        self.boxes = np.zeros((C, max_blocks, V, 4), int)  # each block's pixel_boxes
         self.counts = np.zeros((C, V, W, W), np.int16)
         self._pending = None
 
-    def _obs_sq_outside(self, r0, r1, c0, c1) -> np.ndarray:
-        I = self._integral
-        inside = I[:, r1, c1] - I[:, r0, c1] - I[:, r1, c0] + I[:, r0, c0]
-        return I[:, -1, -1] - inside
+    def _windows(self, arr: np.ndarray, a: int, b: int) -> np.ndarray:
+        """sliding_window_view of a fixed array over its last two axes, kept (it costs ~60 us a call)."""
+        key = (arr is self._K_pad, a, b)
+        if key not in self._window_views:
+            self._window_views[key] = sliding_window_view(arr, (a, b), axis=(-2, -1))
+        return self._window_views[key]
 
-    def _score(self, masks, extent) -> np.ndarray:
-        W, h = self.renderer.width, self.half
-        ra, rb, ca, cb = extent
-        # The hypothesis is zero outside the crop, so its blur is zero outside the crop grown by the
-        # kernel's reach: blur just that, and take the observation's part outside from the integral.
-        ea, eb, fa, fb = max(0, ra - h), min(W, rb + h), max(0, ca - h), min(W, cb + h)
-        crop = masks[:, :, ra:rb, ca:cb].astype(np.float32)
-        bh = self.K[ea:eb, ra:rb] @ crop @ self.K[fa:fb, ca:cb].T
-        r = (bh - self.obs_blur[:, :, ea:eb, fa:fb]).reshape(len(masks), -1)
-        sse = np.einsum("ij,ij->i", r, r) + self._obs_sq_outside(ea, eb, fa, fb)
+    def _extents(self, boxes: np.ndarray, exists: np.ndarray):
+        """Each chain's crop (C,) r0, r1, c0, c1: the union of its existing blocks' pixel boxes
+        (boxes (C, M, V, 4), exists (C, M)); empty (r1 <= r0) for a chain without pixels."""
+        W = self.renderer.width
+        b = np.where(exists[:, :, None, None], boxes, np.array([W, 0, W, 0]))
+        return b[..., 0].min((1, 2)), b[..., 1].max((1, 2)), b[..., 2].min((1, 2)), b[..., 3].max((1, 2))
+
+    def _score(self, masks: np.ndarray, extents) -> np.ndarray:
+        """log-likelihood (C,) of hypothesis masks (C, V, W, W) bool, no pixel outside its chain's
+        extent (_extents).
+
+        The hypothesis is zero outside its crop, so its blur is zero outside the crop grown by the
+        kernel's reach: blur just that, and take the observation's part outside from the integral
+        image. Each chain's crop comes from its own tower only (its side rounded up to CROP_QUANTUM px,
+        so that chains of one crop shape share a batched matmul): a chain's number does not depend on
+        the chains it runs with (a chunk's other scenes; tested)."""
+        W, h, q = self.renderer.width, self.half, CROP_QUANTUM
+        I = self._integral
+        sse = I[:, -1, -1].copy()  # an empty hypothesis: all of the observation
+        r0, r1, c0, c1 = extents
+        has = (r1 > r0) & (c1 > c0)
+        hq, wq = np.minimum(W, -(-(r1 - r0) // q) * q), np.minimum(W, -(-(c1 - c0) // q) * q)
+        r0, c0 = np.minimum(r0, W - hq), np.minimum(c0, W - wq)
+        for shape in set(zip(hq[has].tolist(), wq[has].tolist())):
+            g = np.nonzero(has & (hq == shape[0]) & (wq == shape[1]))[0]
+            a, b = shape
+            ra, ca = r0[g], c0[g]
+            # each chain's windows, gathered from strided views (no copy until indexed)
+            Kr = self._windows(self._K_pad, a + 2 * h, a)[ra, ra]  # (n, a + 2h, a)
+            Kc = self._windows(self._K_pad, b + 2 * h, b)[ca, ca]  # (n, b + 2h, b)
+            crop = sliding_window_view(masks, (a, b), axis=(2, 3))[g, :, ra, ca]  # (n, V, a, b)
+            bh = Kr[:, None] @ crop.astype(np.float32) @ Kc[:, None].transpose(0, 1, 3, 2)
+            ob = self._windows(self._obs_pad, a + 2 * h, b + 2 * h)[g, :, ra, ca]
+            r = (bh - ob).reshape(len(g), -1).astype(np.float64)  # float64 sums: no rounding by position
+            # the grown box in image coordinates, for the observation's part outside it
+            ea, eb = np.maximum(0, r0[g] - h), np.minimum(W, r0[g] + a + h)
+            fa, fb = np.maximum(0, c0[g] - h), np.minimum(W, c0[g] + b + h)
+            inside = I[g, eb, fb] - I[g, ea, fb] - I[g, eb, fa] + I[g, ea, fa]
+            sse[g] = np.einsum("ij,ij->i", r, r) + (I[g, -1, -1] - inside)
         return -0.5 * sse / self.pixel_sd ** 2
 
     def full(self, X: np.ndarray, n: np.ndarray) -> np.ndarray:
         masks = self.renderer.render(X[..., 0], X[..., 1], n)
-        return self._score(masks, self.renderer.extent)
+        exists = np.arange(X.shape[1])[None, :] < n[:, None]
+        boxes = np.zeros(X.shape[:2] + (self.renderer.n_views, 4), int)
+        boxes[np.nonzero(exists)] = self.renderer.boxes
+        return self._score(masks, self._extents(boxes, exists))
 
     def __call__(self, X: np.ndarray, n: np.ndarray) -> np.ndarray:
         level = np.arange(X.shape[1])[None, :]
@@ -155,25 +203,21 @@ class TowerLikelihood:
                 sel = rl == m
                 flat[idx[sel]] -= gone[sel]
         ai, al = np.nonzero(changed & new)  # blocks arriving
+        boxes = self.renderer.pixel_boxes(X[ai, al, 0], X[ai, al, 1], al)
         if len(ai):
-            need = self.renderer.window_size(X[ai, al, 0], X[ai, al, 1], al)
+            need = self.renderer.window_size(boxes)
             if need > self.S:
                 self._grow(need)
-        hit, rows, cols = self.renderer.render_windows(X[ai, al, 0], X[ai, al, 1], al, self.S)
+        hit, rows, cols = self.renderer.render_windows(X[ai, al, 0], X[ai, al, 1], al, self.S, boxes)
         if len(ai):
             idx = self.renderer.flat_index(ai, rows, cols)
             for m in np.unique(al):
                 sel = al == m
                 flat[idx[sel]] += hit[sel]
-        self._pending = (X.copy(), n.copy(), counts, ai, al, hit, rows, cols)
-        kept = new & ~changed
-        r_lo = [self.rows[..., 0][kept], rows[..., 0]]
-        c_lo = [self.cols[..., 0][kept], cols[..., 0]]
-        r_lo, c_lo = np.concatenate([a.ravel() for a in r_lo]), np.concatenate([a.ravel() for a in c_lo])
-        if not len(r_lo):
-            return self._score(counts > 0, (0, 0, 0, 0))
-        extent = (int(r_lo.min()), int(r_lo.max()) + self.S, int(c_lo.min()), int(c_lo.max()) + self.S)
-        return self._score(counts > 0, extent)
+        self._pending = (X.copy(), n.copy(), counts, ai, al, hit, rows, cols, boxes)
+        all_boxes = self.boxes.copy()
+        all_boxes[ai, al] = boxes
+        return self._score(counts > 0, self._extents(all_boxes, new))
 
     def _grow(self, S: int) -> None:
         """Re-render the current towers' windows at side S (the counts do not change)."""
@@ -183,16 +227,17 @@ class TowerLikelihood:
         self.rows, self.cols = np.zeros((C, M, V, S), int), np.zeros((C, M, V, S), int)
         ci, cl = np.nonzero(np.arange(M)[None, :] < self.n[:, None])
         if len(ci):
-            h, r, c = self.renderer.render_windows(self.X[ci, cl, 0], self.X[ci, cl, 1], cl, S)
+            h, r, c = self.renderer.render_windows(self.X[ci, cl, 0], self.X[ci, cl, 1], cl, S, self.boxes[ci, cl])
             self.hits[ci, cl], self.rows[ci, cl], self.cols[ci, cl] = h, r, c
 
     def accept(self, accepted: np.ndarray) -> None:
         """The chains in `accepted` (C,) bool moved to the towers of the last call."""
-        X, n, counts, ai, al, hit, rows, cols = self._pending
+        X, n, counts, ai, al, hit, rows, cols, boxes = self._pending
         self.X[accepted], self.n[accepted], self.counts[accepted] = X[accepted], n[accepted], counts[accepted]
         sel = accepted[ai]
         ai, al = ai[sel], al[sel]
         self.hits[ai, al], self.rows[ai, al], self.cols[ai, al] = hit[sel], rows[sel], cols[sel]
+        self.boxes[ai, al] = boxes[sel]
 
 
 @dataclass(frozen=True)

@@ -9,9 +9,9 @@ after burn-in, thinned). scenes.parquet: one row per scene: status ("ok" or "err
 message, naming the scene and the bad field), the MAP tower, posterior n, and per move type the
 number of proposals and the acceptance rate. A scene with a bad input (missing view, corrupt PNG,
 wrong size) gets its error row; the other scenes of its chunk still run.
-Scene s's chain draws from rng_for(seed, "ipe_vision", scene_id), whatever its chunk; the same
-chunking reproduces rows exactly, a different one can differ only where float32 rounding of the
-batch's common blur crop flips an accept decision.
+Scene s's chain draws from rng_for(seed, "ipe_vision", scene_id), and its likelihood is computed on
+its own crop (ipe/vision.py), so its rows are the same whatever chunk, chunk size or data set size
+it runs in (tested).
 """
 from __future__ import annotations
 

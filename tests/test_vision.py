@@ -91,7 +91,7 @@ def test_incremental_likelihood_equals_rendering_from_scratch(renderer):
     class Checked:
         def __call__(self, X, n):
             a, b = like(X, n), like.full(X, n)
-            worst.append(np.abs(a - b).max() / np.abs(b).max())
+            worst.append(np.abs(a - b).max())
             return a
 
         def accept(self, acc):
@@ -99,8 +99,30 @@ def test_incremental_likelihood_equals_rendering_from_scratch(renderer):
 
     res = run_chains(Checked(), np.zeros((6, 6, 2)), np.full(6, 3), 300, rngs(6, 2), PRIOR, Proposals(),
                      burn_in=100, thin=10, anneal_steps=100)
-    assert max(worst) < 1e-5  # float32 blur of different crops: rounding only
+    assert max(worst) == 0.0  # the same crops and sums: exactly
     assert res.accepted[:, MOVES.index("birth")].sum() + res.accepted[:, MOVES.index("death")].sum() > 0
+
+
+def test_a_chain_does_not_depend_on_the_chains_beside_it(renderer):
+    """A scene's chain gives bit-identical samples and log-likelihoods whether it runs alone, in a
+    batch, or in another order within a batch: so a chunk's size and composition (vision.scenes_per_task,
+    the data set's size) change no posterior. Before, a batch shared one blur crop, and float32 rounding
+    moved every log-likelihood by ~1e-4."""
+    rng = np.random.default_rng(12)
+    towers = [sample_tower(rng, n, 0.3) for n in (4, 2, 5, 3, 6)]
+    obs = _observe(renderer, towers)
+    params = VisionParams(steps=300, burn_in=50, thin=10)
+
+    def run(order):
+        res = infer_towers(obs[order], CAMS, params, [np.random.default_rng([21, i]) for i in order])
+        return {i: (res.X[c], res.n[c], res.log_likelihood[c]) for c, i in enumerate(order)}
+
+    batch, reverse = run([0, 1, 2, 3, 4]), run([4, 3, 2, 1, 0])
+    pairs = run([1, 3]) | run([4, 0, 2])
+    for i in range(len(towers)):
+        alone = run([i])[i]
+        for other in (batch[i], reverse[i], pairs[i]):
+            assert all(np.array_equal(a, b) for a, b in zip(alone, other)), f"chain {i}"
 
 
 # ------------------------------------------------------------------ MH against exact posteriors
