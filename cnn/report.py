@@ -15,19 +15,18 @@ import matplotlib.pyplot as plt  # noqa: E402
 LABEL = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "AlexNet (pretrained)"}
 
 
-def paper_key(network: str, size: int, largest: int) -> str | None:
-    """The paper's row to compare with: its 1,000-image row, or its 200k row for our largest training set."""
-    if size == 1000:
-        return f"{network}(1000)"
-    if size == largest:
-        return f"{network}(200k)"
-    return None
+PAPER_SIZES = {1000: "1000", 200_000: "200k"}  # the training sizes of the paper's Table 2 and 3 rows
+
+
+def paper_key(network: str, size: int) -> str | None:
+    """The paper's row trained on this many images (1,000 or 200,000), if it has one: a smaller
+    profile's largest size is shown without a published row, not beside the 200k one."""
+    return f"{network}({PAPER_SIZES[size]})" if size in PAPER_SIZES else None
 
 
 def _rows(summary, networks, not_run, published_rows, cols, ours):
     """One row per (network, size) trained; one 'not run' row per network not run."""
     rows = []
-    largest = max((n for _, n in summary), default=0)
     for net in networks:
         if net in not_run:
             rows.append({"network": net, "train_size": "", "n_models": 0, **{c: "" for c in cols},
@@ -36,7 +35,7 @@ def _rows(summary, networks, not_run, published_rows, cols, ours):
         for (n_net, n), s in sorted(summary.items()):
             if n_net != net:
                 continue
-            key = paper_key(net, n, largest)
+            key = paper_key(net, n)
             paper = published_rows.get(key) if key else None
             rows.append({"network": net, "train_size": n, "n_models": s["n_models"],
                          **{c: round(ours(s, c), 1) for c in cols}, "paper_row": key if paper else "",

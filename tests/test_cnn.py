@@ -227,6 +227,22 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     assert len(relogged) == 1 and relogged[0].data.tags["reused"] == "true" and lenet.data.tags["reused"] == "false"
 
 
+def test_only_the_papers_training_sizes_sit_beside_its_rows():
+    """Table 2 puts our 1,000 and 200,000-image rows beside the paper's; a smaller profile's largest
+    size (here 2,000) gets no published row, rather than the 200k one."""
+    from cnn.report import table2
+    from tasks.tables import published_results
+    s = {"n_models": 1, "test_acc_stable": 60.0, "test_acc_unstable": 70.0, "test_acc_all": 65.0}
+    rows = table2({("lenet", n): s for n in (1000, 2000, 200_000)}, ["lenet"], {}, published_results())
+    assert [(r["train_size"], r["paper_row"]) for r in rows] == [(1000, "lenet(1000)"), (2000, ""),
+                                                                 (200_000, "lenet(200k)")]
+    published = published_results()["table2_asymmetry"]["rows"]["lenet(200k)"]
+    assert [rows[2][f"paper_{c}"] for c in ("stable", "unstable", "all")] == published
+    assert rows[1]["paper_all"] == ""
+    only_2000 = table2({("lenet", 2000): s}, ["lenet"], {}, published_results())
+    assert only_2000[0]["paper_row"] == ""
+
+
 def test_experiments_3_and_4_say_which_cnns_are_not_trained_yet(data_root):
     from tasks.experiments34 import cnn_predictions
     cfg = cfg_for(data_root, "cnn.networks=[lenet,alexnet_pretrained]", "cnn.sizes=[100]", "cnn.subsets=2")
