@@ -38,13 +38,10 @@ def perceptions(cfg: Config, geometry: pa.Table, progress: bool) -> tuple[dict, 
     data = dataset_fingerprint(cfg, DATASET)
     out, vision = {"ipe_perfect": (perfect_scenes(geometry), data)}, {}
     if "ipe" in cfg.grid.models:
-        from tasks.vision import physics_scenes, run_vision, vision_accuracy, vision_dir  # once per scene
-        samples, per_scene = run_vision(cfg, DATASET)
+        from tasks.vision import physics_scenes, report_unread, run_vision, vision_accuracy, vision_dir
+        samples, per_scene = run_vision(cfg, DATASET)  # once per scene
         vision = vision_accuracy(samples, per_scene, geometry)
-        failed = [r for r in per_scene.to_pylist() if r["status"] != "ok"]
-        if failed:
-            print(f"vision: {len(failed)} scene(s) could not be read and are left out of the full IPE: "
-                  + "; ".join(r["error"] for r in failed[:5]))
+        report_unread(per_scene, DATASET)
         out["ipe"] = (physics_scenes(samples, cfg.physics.n_runs), vision_dir(cfg, DATASET).name)
     return {m: out[m] for m in cfg.grid.models}, vision
 

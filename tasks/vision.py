@@ -190,6 +190,16 @@ def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[
             pa.concat_tables([pq.read_table(p[1], schema=SCENES_SCHEMA) for p in parts]))
 
 
+def report_unread(per_scene: pa.Table, name: str) -> list[str]:
+    """Prints, once, the scenes of set `name` the vision could not read (they have no samples, so
+    the full IPE leaves them out) and returns their ids."""
+    failed = [r for r in per_scene.to_pylist() if r["status"] != "ok"]
+    if failed:
+        print(f"vision: {len(failed)} scene(s) of {name} could not be read and are left out of the full IPE: "
+              + "; ".join(r["error"] for r in failed[:5]))
+    return [r["scene_id"] for r in failed]
+
+
 def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, list]]:
     """The physics sweep's input: per scene, n_per_scene posterior samples, evenly spaced through the
     chain (deterministic; samples are reused in order when a scene has fewer)."""

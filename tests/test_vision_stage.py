@@ -3,7 +3,7 @@ import pyarrow as pa
 import pytest
 
 from conf import config_from_argv
-from tasks.vision import run_vision, vision_accuracy, vision_dir
+from tasks.vision import report_unread, run_vision, vision_accuracy, vision_dir
 
 ARGS = ["stimuli.n_test=6", "render.image_size=64", "render.view_size=64", "vision.steps=200",
         "vision.burn_in=100", "vision.anneal_steps=50", "vision.thin=10", "vision.scenes_per_task=2"]
@@ -23,6 +23,20 @@ def test_chunks_resume_and_give_the_same_posterior(tmp_path, ray_session):
     assert {p: p.stat().st_mtime_ns for p in kept} == kept  # only the missing chunk ran again
     assert samples2.equals(samples) and scenes2.equals(scenes)
 
+    # another chunk size: another folder, the same posterior (a chain does not see its chunk-mates)
+    other = config_from_argv([f"data_root={tmp_path}", *ARGS, "vision.scenes_per_task=4"])
+    samples3, scenes3 = run_vision(other, "test", progress=False)
+    assert vision_dir(other, "test") != folder
+    assert samples3.equals(samples) and scenes3.equals(scenes)
+
+
+def test_unread_scenes_are_named_once(capsys):
+    per_scene = pa.table({"scene_id": ["a", "b", "c"], "status": ["ok", "error", "ok"],
+                          "error": ["", "scene b: view1_png is not a readable PNG", ""]})
+    assert report_unread(per_scene, "transfer3") == ["b"]
+    out = capsys.readouterr().out
+    assert out.count("vision: 1 scene(s) of transfer3 could not be read") == 1 and "view1_png" in out
+    assert report_unread(per_scene.slice(0, 1), "test") == [] and capsys.readouterr().out == ""
 
 def test_vision_accuracy_scores_counts_and_posterior_means():
     """Two scenes: one recovered with 2 cm and 4 cm errors on its upper blocks; one whose posterior
