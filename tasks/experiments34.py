@@ -19,7 +19,10 @@ from tasks.tables import published_results, rows_csv
 from tasks.tracking import FlowRun
 
 BOUNDARY_SETS = ("boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4")
-TRANSFER_SETS = ("transfer3", "test", "transfer5")  # the columns 3, 4, 5 of Table 3
+# The columns 3, 4, 5 of Table 3. The paper generates 200 test images of 3 and of 5 blocks and does not
+# say where its 4-block column comes from (its values differ from Table 2's, so perhaps another set);
+# here it is the Experiment 1 test set, so that column equals Table 2's "all".
+TRANSFER_SETS = ("transfer3", "test", "transfer5")
 NETWORK_NAMES = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "AlexNet (P)"}
 
 
