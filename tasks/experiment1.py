@@ -120,7 +120,11 @@ def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, 
         md.append(grid_markdown(rows, "acc_stable", f"{name}, {label} force: accuracy on stable towers"))
         md.append(grid_markdown(rows, "acc_unstable", f"{name}, {label} force: accuracy on unstable towers"))
         if human_path is not None:
-            md.append(grid_markdown(rows, "human_r_p_fall", f"{name}, {label} force: Pearson r with humans"))
+            # the paper's IPE response for humans is the fraction of blocks that moved (its Figure 4)
+            md.append(grid_markdown(rows, "human_r_moved", f"{name}, {label} force: Pearson r with humans, "
+                                    "IPE response = fraction of blocks moved"))
+            md.append(grid_markdown(rows, "human_r_p_fall", f"{name}, {label} force: Pearson r with humans, "
+                                    "IPE response = p_fall"))
     md.append(f"Human responses: {human_path}" if human_path is not None else
               "Human responses: none configured (human.responses), so no human figures are shown.")
     files = {

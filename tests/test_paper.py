@@ -67,7 +67,9 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
 def test_human_rows_and_correlations_appear_with_a_response_file(with_humans):
     root, out = with_humans
     assert "| Human |" in out["exp4"]["files"]["md"].read_text()
-    assert "Pearson r with humans" in out["exp1"]["files"]["table1_md"].read_text()
+    table1 = out["exp1"]["files"]["table1_md"].read_text()
+    assert "Pearson r with humans, IPE response = fraction of blocks moved" in table1
+    assert "Pearson r with humans, IPE response = p_fall" in table1
     human_row = next(r for r in out["exp4"]["rows"] if r["model"] == "Human")
     assert 0 <= human_row["transfer3"] <= 100 and human_row["test"] == human_row["test"]  # judged, not NaN
 
