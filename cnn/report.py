@@ -40,8 +40,16 @@ def _rows(summary, networks, not_run, published_rows, cols, ours):
             rows.append({"network": net, "train_size": n, "n_models": s["n_models"],
                          **{c: round(ours(s, c), 1) for c in cols}, "paper_row": key if paper else "",
                          **{f"paper_{c}": (v if paper else "") for c, v in zip(cols, paper or [None] * len(cols))},
-                         "status": "trained"})
+                         "status": _status(s)})
     return rows
+
+
+def _status(s: dict) -> str:
+    """'trained', or a warning when the network gives one answer to every test image (a training that
+    did not learn, e.g. AlexNet from scratch on a few hundred images: its 50% is no result)."""
+    if {round(s["test_acc_stable"], 6), round(s["test_acc_unstable"], 6)} == {0.0, 100.0}:
+        return "trained, but gives one answer to every test image"
+    return "trained"
 
 
 def table2(summary, networks, not_run, published) -> list[dict]:

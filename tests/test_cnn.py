@@ -229,7 +229,8 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
 
 def test_only_the_papers_training_sizes_sit_beside_its_rows():
     """Table 2 puts our 1,000 and 200,000-image rows beside the paper's; a smaller profile's largest
-    size (here 2,000) gets no published row, rather than the 200k one."""
+    size (here 2,000) gets no published row, rather than the 200k one. A network with one answer for
+    every image is flagged."""
     from cnn.report import table2
     from tasks.tables import published_results
     s = {"n_models": 1, "test_acc_stable": 60.0, "test_acc_unstable": 70.0, "test_acc_all": 65.0}
@@ -240,7 +241,11 @@ def test_only_the_papers_training_sizes_sit_beside_its_rows():
     assert [rows[2][f"paper_{c}"] for c in ("stable", "unstable", "all")] == published
     assert rows[1]["paper_all"] == ""
     only_2000 = table2({("lenet", 2000): s}, ["lenet"], {}, published_results())
-    assert only_2000[0]["paper_row"] == ""
+    assert only_2000[0]["paper_row"] == "" and only_2000[0]["status"] == "trained"
+    # a network that answers 'fall' to every image is flagged, not shown as a plain 50%
+    always_fall = {**s, "test_acc_stable": 0.0, "test_acc_unstable": 100.0, "test_acc_all": 50.0}
+    assert table2({("alexnet", 500): always_fall}, ["alexnet"], {}, published_results())[0]["status"] == \
+        "trained, but gives one answer to every test image"
 
 
 def test_experiments_3_and_4_say_which_cnns_are_not_trained_yet(data_root):
