@@ -25,7 +25,7 @@ SATURATION_THRESHOLD = 40
 CROP_QUANTUM = 8
 # Bumped whenever a change can alter any inferred number, so stored posteriors are not reused across it
 # (2: the likelihood in float32 windows and re-rendered per changed block, 41f5fc6, whose posteriors the
-# cache did not yet tell apart; 3: each chain's crop its own, not the batch's, and float64 sums).
+# cache did not yet tell apart; 3: each chain's crop its own, not the batch's, summed in float64).
 REVISION = 3
 
 
@@ -141,10 +141,15 @@ class TowerLikelihood:
 
     def _extents(self, boxes: np.ndarray, exists: np.ndarray):
         """Each chain's crop (C,) r0, r1, c0, c1: the union of its existing blocks' pixel boxes
-        (boxes (C, M, V, 4), exists (C, M)); empty (r1 <= r0) for a chain without pixels."""
+        (boxes (C, M, V, 4), exists (C, M)) and a pixel more on every side (the boxes are computed in
+        float64, the hits in float32: a pixel on a box's edge may go either way); empty (r1 <= r0)
+        for a chain without blocks."""
         W = self.renderer.width
         b = np.where(exists[:, :, None, None], boxes, np.array([W, 0, W, 0]))
-        return b[..., 0].min((1, 2)), b[..., 1].max((1, 2)), b[..., 2].min((1, 2)), b[..., 3].max((1, 2))
+        r0, r1, c0, c1 = b[..., 0].min((1, 2)), b[..., 1].max((1, 2)), b[..., 2].min((1, 2)), b[..., 3].max((1, 2))
+        some = r1 > r0
+        return (np.where(some, np.maximum(r0 - 1, 0), r0), np.where(some, np.minimum(r1 + 1, W), r1),
+                np.where(some, np.maximum(c0 - 1, 0), c0), np.where(some, np.minimum(c1 + 1, W), c1))
 
     def _score(self, masks: np.ndarray, extents) -> np.ndarray:
         """log-likelihood (C,) of hypothesis masks (C, V, W, W) bool, no pixel outside its chain's
@@ -172,12 +177,14 @@ class TowerLikelihood:
             crop = sliding_window_view(masks, (a, b), axis=(2, 3))[g, :, ra, ca]  # (n, V, a, b)
             bh = Kr[:, None] @ crop.astype(np.float32) @ Kc[:, None].transpose(0, 1, 3, 2)
             ob = self._windows(self._obs_pad, a + 2 * h, b + 2 * h)[g, :, ra, ca]
-            r = (bh - ob).reshape(len(g), -1).astype(np.float64)  # float64 sums: no rounding by position
+            r = (bh - ob).reshape(len(g), -1)
             # the grown box in image coordinates, for the observation's part outside it
             ea, eb = np.maximum(0, r0[g] - h), np.minimum(W, r0[g] + a + h)
             fa, fb = np.maximum(0, c0[g] - h), np.minimum(W, c0[g] + b + h)
             inside = I[g, eb, fb] - I[g, ea, fb] - I[g, eb, fa] + I[g, ea, fa]
-            sse[g] = np.einsum("ij,ij->i", r, r) + (I[g, -1, -1] - inside)
+            # a row's pairwise float64 sum depends on that row alone (einsum's does not: a batch of one
+            # takes another loop, measured)
+            sse[g] = np.square(r).sum(axis=1, dtype=np.float64) + (I[g, -1, -1] - inside)
         return -0.5 * sse / self.pixel_sd ** 2
 
     def full(self, X: np.ndarray, n: np.ndarray) -> np.ndarray:

@@ -86,12 +86,21 @@ def test_incremental_likelihood_equals_rendering_from_scratch(renderer):
     towers = [sample_tower(rng, n, 0.3) for n in (2, 3, 4, 5, 6, 4)]
     like = TowerLikelihood(SilhouetteRenderer(CAMS, 64, 1.0, *pooled_offsets(2)), _observe(renderer, towers),
                            2.0, 0.05, 6)
-    worst = []
+    worst, outside = [], []
 
     class Checked:
         def __call__(self, X, n):
             a, b = like(X, n), like.full(X, n)
             worst.append(np.abs(a - b).max())
+            # every pixel of every hypothesis lies inside its chain's crop
+            masks = like.renderer.render(X[..., 0], X[..., 1], n)
+            exists = np.arange(X.shape[1])[None, :] < n[:, None]
+            boxes = np.zeros(X.shape[:2] + (len(CAMS), 4), int)
+            boxes[np.nonzero(exists)] = like.renderer.boxes
+            for c, (r0, r1, c0, c1) in enumerate(zip(*like._extents(boxes, exists))):
+                inside = np.zeros(masks.shape[1:], bool)
+                inside[:, r0:r1, c0:c1] = True
+                outside.append(int((masks[c] & ~inside).sum()))
             return a
 
         def accept(self, acc):
@@ -100,6 +109,7 @@ def test_incremental_likelihood_equals_rendering_from_scratch(renderer):
     res = run_chains(Checked(), np.zeros((6, 6, 2)), np.full(6, 3), 300, rngs(6, 2), PRIOR, Proposals(),
                      burn_in=100, thin=10, anneal_steps=100)
     assert max(worst) == 0.0  # the same crops and sums: exactly
+    assert max(outside) == 0
     assert res.accepted[:, MOVES.index("birth")].sum() + res.accepted[:, MOVES.index("death")].sum() > 0
 
 
