@@ -11,10 +11,7 @@ def parse_cli(argv: list[str] | None, doc: str, check: Callable[[Config], None] 
     """The checked config, or exit: 0 after --help, 2 with a message naming the bad key. `check(cfg)`
     looks at the flow's own inputs (a file a key names) and raises ConfigError, still before any work."""
     argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help", "help") for a in argv):
-        profile = next((a.split("=", 1)[1] for a in argv if a.startswith("profile=")), "laptop")
-        print((doc or "").strip() + "\n\n" + help_text(profile if profile in ("laptop", "paper") else "laptop"))
-        raise SystemExit(0)
+    help_if_asked(argv, doc)
     try:
         cfg = config_from_argv(argv)
         if check is not None:
@@ -22,6 +19,15 @@ def parse_cli(argv: list[str] | None, doc: str, check: Callable[[Config], None] 
         return cfg
     except ConfigError as e:
         _exit(e)
+
+
+def help_if_asked(argv: list[str], doc: str) -> None:
+    """With -h, --help or help among the arguments: print the flow's usage and every key with the
+    default of the profile given (profile=...), and exit 0."""
+    if any(a in ("-h", "--help", "help") for a in argv):
+        profile = next((a.split("=", 1)[1] for a in argv if a.startswith("profile=")), "laptop")
+        print((doc or "").strip() + "\n\n" + help_text(profile if profile in ("laptop", "paper") else "laptop"))
+        raise SystemExit(0)
 
 
 def checked(check: Callable, *args):

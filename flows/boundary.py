@@ -12,12 +12,12 @@ ipe_predictions.parquet).
 """
 import sys
 
-from tasks.experiments34 import run_boundary
+from tasks.experiments34 import BOUNDARY_SETS, run_boundary
 from tasks.flowrun import report_flow
 
 
 def main(argv=None):
-    return report_flow(argv, __doc__, "boundary", run_boundary)
+    return report_flow(argv, __doc__, "boundary", run_boundary, BOUNDARY_SETS)
 
 
 if __name__ == "__main__":

@@ -30,10 +30,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from conf import ConfigError, config_from_argv, help_text  # noqa: E402
-from conf.cli import checked  # noqa: E402
+from conf import ConfigError, config_from_argv  # noqa: E402
+from conf.cli import checked, help_if_asked  # noqa: E402
 from tasks import store  # noqa: E402
 from tasks.physics import perfect_scenes, sweep, test_geometry  # noqa: E402
+from tasks.preflight import preflight  # noqa: E402
+from tasks.runtime import init_ray  # noqa: E402
 from tasks.tables import published_results  # noqa: E402
 from tasks.tracking import flow_run  # noqa: E402
 
@@ -131,17 +133,16 @@ def markdown(cfg, result) -> str:
 
 
 def main(argv: list[str]) -> int:
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
-        print(help_text())
-        return 0
+    help_if_asked(argv, __doc__)
     opts = {"lo": 30.0, "hi": 3000.0, "coarse": 6.0, "refine": 4.0}
     rest = []
     for a in argv:
         if a.startswith("--"):
-            key, _, value = a[2:].partition("=")
+            key, eq, value = a[2:].partition("=")
             if key not in opts:
                 raise ConfigError(f"--{key}: unknown option; options: {', '.join('--' + k for k in opts)}")
+            if not eq:
+                raise ConfigError(f"--{key}: give its value with '=', e.g. --{key}={opts[key]:g}")
             try:
                 opts[key] = float(value)
             except ValueError:
@@ -153,7 +154,9 @@ def main(argv: list[str]) -> int:
     if opts["coarse"] < 3 or opts["refine"] < 0:
         raise ConfigError("--coarse must be >= 3 and --refine >= 0")
     cfg = config_from_argv(rest)
+    preflight(cfg, ["test"])
     target = table1(cfg)
+    init_ray(cfg.ray)  # before the stimuli may be made: ray.address is honoured, and an unreachable one named
 
     geometry = test_geometry(cfg, "test")
     scenes = perfect_scenes(geometry)

@@ -32,13 +32,19 @@ import time
 
 from conf.cli import checked, parse_cli
 from tasks import cnn
+from tasks.preflight import preflight
 from tasks.runtime import init_ray
 from tasks.stimuli import ensure_datasets
 from tasks.tables import published_results
 from tasks.tracking import flow_run, ui_command
 
+def check_inputs(cfg):
+    preflight(cfg, ["train", *cnn.EVAL_SETS])
+    cnn.plan(cfg)
+
+
 def main(argv=None):
-    cfg = parse_cli(argv, __doc__, cnn.plan)  # every config error before any compute
+    cfg = parse_cli(argv, __doc__, check_inputs)  # every config error before any compute
     checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     checked(cnn.use_gpu, cfg)  # cnn.device=gpu on a cluster without enough GPUs: before any stage
     t0 = time.perf_counter()

@@ -19,6 +19,7 @@ import sys
 
 from conf.cli import checked, parse_cli
 from tasks.human_design import build_design, check_datasets, db_path, load_images
+from tasks.preflight import check_writable, preflight
 from tasks.responses import responses_path
 from tasks.stimuli import ensure_datasets
 
@@ -35,16 +36,27 @@ def _setup(cfg):
         return build_design(cfg)
 
 
+def check_inputs(cfg):
+    check_datasets(cfg)
+    preflight(cfg, cfg.human.datasets, tracking=False)
+    check_writable("human.db", db_path(cfg))
+    check_writable("human.responses", responses_path(cfg))
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     command = argv.pop(0) if argv and argv[0] in COMMANDS else None
-    cfg = parse_cli(argv, __doc__, check_datasets)
+    if command is None and argv and "=" not in argv[0] and argv[0] not in ("-h", "--help", "help"):
+        print(f"error: {argv[0]!r} is not a command: choose {' or '.join(COMMANDS)} (see --help)", file=sys.stderr)
+        raise SystemExit(2)
+    cfg = parse_cli(argv, __doc__, check_inputs)
     if command is None:
         print(f"error: name a command first: {' or '.join(COMMANDS)} (see --help)", file=sys.stderr)
         raise SystemExit(2)
     from tasks.human_store import ResponseStore
     design = _setup(cfg)
-    rs = ResponseStore(db_path(cfg), design, cfg.seed, cfg.human.session_timeout_min * 60)
+    # a database made for another design: exit 2 naming human.db (the stimuli, if just made, stay valid)
+    rs = checked(ResponseStore, db_path(cfg), design, cfg.seed, cfg.human.session_timeout_min * 60)
     try:
         if command == "export":
             from tasks.human_export import export_responses

@@ -13,12 +13,13 @@ import sys
 import time
 
 from conf.cli import checked, parse_cli
+from tasks.preflight import preflight
 from tasks.runtime import init_ray
 from tasks.stimuli import dataset_dir, ensure_datasets
 
 
 def main(argv=None):
-    cfg = parse_cli(argv, __doc__)
+    cfg = parse_cli(argv, __doc__, lambda c: preflight(c, c.stimuli.datasets, tracking=False))
     checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     t0 = time.perf_counter()
     manifests = ensure_datasets(cfg)

@@ -22,7 +22,7 @@ from tasks.tracking import flow_run, ui_command
 
 
 def check_inputs(cfg):
-    check_ipe_inputs(cfg)
+    check_ipe_inputs(cfg, ["train", *cnn.EVAL_SETS])
     cnn.plan(cfg)
     check_report(cfg)
 

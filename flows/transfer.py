@@ -12,12 +12,12 @@ ipe_predictions.parquet).
 """
 import sys
 
-from tasks.experiments34 import run_transfer
+from tasks.experiments34 import TRANSFER_SETS, run_transfer
 from tasks.flowrun import report_flow
 
 
 def main(argv=None):
-    return report_flow(argv, __doc__, "transfer", run_transfer)
+    return report_flow(argv, __doc__, "transfer", run_transfer, TRANSFER_SETS)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,11 @@ def experiment_specs(n_test: int, n_train: int, n_boundary: int, n_transfer: int
     return {s.name: s for s in specs}
 
 
+def scene_id(dataset: str, index: int) -> str:
+    """A scene's id: its dataset and index (the seed and config are the dataset folder's digest's)."""
+    return f"{dataset}-{index:06d}"
+
+
 def make_scene(spec: DatasetSpec, index: int, seed: int, cameras: CameraDistribution, offset_sd4: float,
                size: float = 1.0) -> dict:
     """The geometry, ground truth and camera of scene `index` of a dataset (no pixels): the Parquet row's
@@ -67,7 +72,7 @@ def make_scene(spec: DatasetSpec, index: int, seed: int, cameras: CameraDistribu
         facing = critical if spec.restricted_camera else None
     cam = sample_camera(camera_rng, bx, by, cameras, size, facing_across=facing)
     return {
-        "scene_id": f"{spec.name}-{index:06d}",
+        "scene_id": scene_id(spec.name, index),
         "dataset": spec.name,
         "scene_index": index,
         "n_blocks": spec.n_blocks,

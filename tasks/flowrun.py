@@ -2,21 +2,25 @@
 from __future__ import annotations
 
 from conf.cli import checked, parse_cli
+from tasks.preflight import preflight
 from tasks.responses import check_responses
 from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
 from tasks.vision import check_vision
 
 
-def check_ipe_inputs(cfg) -> None:
-    """For parse_cli in the flows that run the IPE: the human-response file and the vision settings."""
+def check_ipe_inputs(cfg, datasets=("test",)) -> None:
+    """For parse_cli in the flows that run the IPE on `datasets`: the preflight, the human-response file
+    and the vision settings."""
+    preflight(cfg, datasets)
     check_responses(cfg)
     check_vision(cfg)
 
 
-def report_flow(argv, doc: str, flow: str, work, report: str = "md") -> dict:
-    """Runs work(cfg, run) under a parent run named `flow`; prints its report file and where things are."""
-    cfg = parse_cli(argv, doc, check_ipe_inputs)
+def report_flow(argv, doc: str, flow: str, work, datasets, report: str = "md") -> dict:
+    """Runs work(cfg, run) on `datasets` under a parent run named `flow`; prints its report file and
+    where things are."""
+    cfg = parse_cli(argv, doc, lambda c: check_ipe_inputs(c, datasets))
     checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     with flow_run(cfg, flow) as run:
         out = work(cfg, run)

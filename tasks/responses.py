@@ -58,8 +58,17 @@ def check_responses(cfg: Config) -> None:
     """For parse_cli: the configured human-response file exists and reads, else a ConfigError naming
     human.responses, before Ray, MLflow or any stage starts."""
     try:
-        human_fall_proportions(cfg)
+        human, path = human_fall_proportions(cfg)
     except (OSError, ValueError) as e:  # UnicodeDecodeError is a ValueError
         why = str(e).removeprefix("human.responses: ")
         raise ConfigError(f"human.responses: {why} (expected a CSV with the header {','.join(HEADER)}; "
                           f"'' reads DATA_ROOT/human/human_responses.csv if it exists)") from None
+    if human:
+        # scene ids are '<dataset>-<index>': a file of other ids (another project, a typo) would leave every
+        # human figure blank, silently
+        from ipe.scenes import scene_id
+        from tasks.stimuli import dataset_specs
+        ours = {scene_id(spec.name, i) for spec in dataset_specs(cfg).values() for i in range(spec.n_scenes)}
+        if not ours & human.keys():
+            raise ConfigError(f"human.responses: none of the {len(human)} judged scene ids in {path} (e.g. "
+                              f"{next(iter(human))!r}) is a scene of this config's datasets (e.g. {scene_id('test', 0)!r})")

@@ -142,6 +142,12 @@ def _plan(cfg: Config, names) -> list[tuple[DatasetSpec, dict, list]]:
     return plans
 
 
+def check_stimulus_folders(cfg: Config, names) -> None:
+    """For a flow's preflight: the named datasets exist in this config and their folders, where they
+    exist, were made with it (a StaleDatasetError, a ConfigError, otherwise). Reads manifests only."""
+    _plan(cfg, names)
+
+
 def ensure_datasets(cfg: Config, names=None, progress: bool = True) -> dict[str, dict]:
     """Make (or reuse) the named datasets (default: cfg.stimuli.datasets); returns their manifests."""
     plans = _plan(cfg, names if names is not None else cfg.stimuli.datasets)

@@ -63,3 +63,83 @@ def test_an_unreachable_ray_address_stops_the_flow_within_seconds(tmp_path):
     assert "error: ray.address=127.0.0.1:1: no Ray cluster answered" in out.stderr
     assert "leave ray.address and RAY_ADDRESS empty" in out.stderr
     assert not root.exists()
+
+
+# ------------------------------------------------------------------ what the config points at
+
+def _file(path: Path, text: str = "") -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def _stale_test_folder(root: Path) -> None:
+    _file(root / "stimuli" / "test" / "_manifest.json", '{"digest": "made-by-another-config"}')
+
+
+def _foreign_responses(root: Path) -> str:
+    return str(_file(root.parent / "humans.csv", "scene_id,n_responses,n_fall\nfoo-1,10,3\nfoo-2,10,7\n"))
+
+
+@pytest.mark.parametrize("flow, make, args, words", [
+    # data_root: a file where the folder should be
+    ("grid_sweep", lambda r: _file(r), [], ["data_root:", "exists and is not a folder"]),
+    ("make_stimuli", lambda r: _file(r), [], ["data_root:", "exists and is not a folder"]),
+    # a folder another configuration made: refused before Ray, not a traceback once running
+    ("grid_sweep", _stale_test_folder, [], ["stimuli", "made with another configuration", "data_root="]),
+    ("make_stimuli", _stale_test_folder, ["stimuli.datasets=[test]"], ["made with another configuration"]),
+    # an MLflow server nobody answers (MLflow alone retries it for minutes)
+    ("grid_sweep", None, ["tracking.uri=http://127.0.0.1:1"], ["tracking.uri=http://127.0.0.1:1: no MLflow server"]),
+    ("data_sweep", None, ["tracking.uri=http://127.0.0.1:1"], ["tracking.uri=http://127.0.0.1:1"]),
+    # a human-response file of other scenes would leave every human figure blank
+    ("grid_sweep", None, ["human.responses={responses}"], ["human.responses: none of the 2 judged scene ids",
+                                                           "'foo-1'", "'test-000000'"]),
+    # where the human experiment writes
+    ("human_experiment", None, ["export", "human.db={afile}/x.sqlite"], ["human.db:", "is a file, not a folder"]),
+    ("human_experiment", None, ["export", "human.responses={afile}/out.csv"], ["human.responses:", "is a file"]),
+    ("human_experiment", None, ["srve"], ["'srve' is not a command: choose serve or export"]),
+])
+def test_what_the_config_points_at_is_checked_before_any_work(flow, make, args, words, tmp_path, ray_session,
+                                                              capsys):
+    root = tmp_path / "data"
+    if make:
+        make(root)
+    afile = _file(tmp_path / "afile")
+    args = [a.format(responses=_foreign_responses(root), afile=afile) for a in args]
+    before = sorted(p for p in tmp_path.rglob("*"))
+    command = args[:1] if args[:1] in (["export"], ["srve"]) else []
+    err = run_flow(flow, [*command, f"data_root={root}", *args[len(command):]], capsys)
+    assert err.startswith("error: ")
+    for w in words:
+        assert w in err
+    assert sorted(p for p in tmp_path.rglob("*")) == before  # nothing written
+
+
+def test_a_missing_published_results_file_stops_the_flow_before_any_work(tmp_path, ray_session, capsys,
+                                                                          monkeypatch):
+    monkeypatch.setenv("PUBLISHED_RESULTS", str(tmp_path / "nope.json"))
+    root = tmp_path / "data"
+    err = run_flow("grid_sweep", [f"data_root={root}"], capsys)
+    assert err.startswith("error: PUBLISHED_RESULTS: ") and "nope.json cannot be read" in err
+    assert not root.exists()
+
+
+def test_calibrate_joins_the_configured_ray_before_making_stimuli(tmp_path):
+    """calibrate started a local Ray of its own when the test stimuli were missing, whatever ray.address
+    said. A subprocess, as for grid_sweep above."""
+    import subprocess
+    root = tmp_path / "data"
+    out = subprocess.run([sys.executable, "flows/calibrate.py", f"data_root={root}", "ray.address=127.0.0.1:1"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "error: ray.address=127.0.0.1:1: no Ray cluster answered" in out.stderr
+    assert not root.exists()
+
+
+def test_calibrate_help_shows_the_profile_asked_for(capsys):
+    import calibrate
+    with pytest.raises(SystemExit) as stop:
+        calibrate.main(["profile=paper", "help"])
+    assert stop.value.code == 0
+    out = capsys.readouterr().out
+    assert "stimuli.n_test" in out and "1000" in out.split("stimuli.n_test", 1)[1].split("\n", 1)[0]

@@ -1,0 +1,83 @@
+"""Checks every flow makes on what its config points at, before Ray, MLflow or any stage starts.
+
+Each raises a ConfigError naming the setting (parse_cli turns it into one `error:` line and exit 2):
+a data root that cannot be a folder, a published-results file that is missing or unreadable, a
+tracking server nobody answers (MLflow alone retries such a URI for minutes), and stimulus folders
+that another configuration made (ensure_datasets would refuse them only once the flow was running).
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+from urllib.parse import urlparse
+
+from conf import Config, ConfigError
+
+CONNECT_TIMEOUT_S = 5.0
+
+
+def check_writable(key: str, path: Path, folder: bool = False) -> None:
+    """`path` (a file, or a folder) can be created or written: nothing in its way that is not a folder,
+    and its first existing folder writable."""
+    path = Path(path)
+    if folder and path.exists() and not path.is_dir():
+        raise ConfigError(f"{key}: {path} exists and is not a folder")
+    if not folder and path.is_dir():
+        raise ConfigError(f"{key}: {path} is a folder, expected a file path")
+    parent = path if folder else path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(f"{key}: {path} cannot be created: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"{key}: {path} cannot be created: {parent} is not writable")
+
+
+def check_published() -> None:
+    """PUBLISHED_RESULTS, when set, names a readable JSON file with the paper's three tables."""
+    from tasks.tables import PUBLISHED
+    name = os.environ.get("PUBLISHED_RESULTS")
+    if not name:
+        return
+    hint = f" (unset PUBLISHED_RESULTS to use {PUBLISHED})"
+    try:
+        data = json.loads(Path(name).read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"PUBLISHED_RESULTS: {name} cannot be read as JSON: {e}{hint}") from None
+    missing = [k for k in ("table1_ipe_grid", "table2_asymmetry", "table3_transfer")
+               if not isinstance(data, dict) or k not in data]
+    if missing:
+        raise ConfigError(f"PUBLISHED_RESULTS: {name} lacks {', '.join(missing)}{hint}")
+
+
+def check_tracking(cfg: Config) -> None:
+    """An http(s) tracking URI takes a TCP connection; a local SQLite store's folder can be written."""
+    from tasks.tracking import tracking_uri
+    uri = tracking_uri(cfg)
+    key = "tracking.uri" if cfg.tracking.uri else "MLFLOW_TRACKING_URI" if os.environ.get("MLFLOW_TRACKING_URI") \
+        else "data_root"
+    u = urlparse(uri)
+    if u.scheme in ("http", "https"):
+        port = u.port or (443 if u.scheme == "https" else 80)
+        try:
+            socket.create_connection((u.hostname, port), timeout=CONNECT_TIMEOUT_S).close()
+        except OSError as e:
+            raise ConfigError(f"{key}={uri}: no MLflow server answered ({u.hostname}:{port}: {e.strerror or e}); "
+                              "leave tracking.uri empty for a local store under data_root") from None
+    elif u.scheme == "sqlite" and u.path not in ("", "/", "/:memory:"):
+        check_writable(key, Path(u.path[1:]))  # sqlite:///rel.db, sqlite:////abs.db
+
+
+def preflight(cfg: Config, datasets=(), tracking: bool = True) -> None:
+    """The data root, the stimulus folders of `datasets` (those that exist) against this config, and for
+    a flow that reports (`tracking`) the published results and the MLflow store."""
+    from tasks.stimuli import check_stimulus_folders
+    check_writable("data_root", Path(cfg.data_root), folder=True)
+    check_stimulus_folders(cfg, list(datasets))
+    if tracking:
+        check_published()
+        check_tracking(cfg)
