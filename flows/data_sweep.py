@@ -38,6 +38,7 @@ from tasks.stimuli import ensure_datasets
 from tasks.tables import published_results
 from tasks.tracking import flow_run, ui_command
 
+
 def check_inputs(cfg):
     preflight(cfg, ["train", *cnn.EVAL_SETS])
     cnn.plan(cfg)

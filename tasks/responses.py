@@ -68,7 +68,9 @@ def check_responses(cfg: Config) -> None:
         # human figure blank, silently
         from ipe.scenes import scene_id
         from tasks.stimuli import dataset_specs
-        ours = {scene_id(spec.name, i) for spec in dataset_specs(cfg).values() for i in range(spec.n_scenes)}
+        ours = {scene_id(spec.name, i) for spec in dataset_specs(cfg).values() if spec.name != "train"
+                for i in range(spec.n_scenes)}
         if not ours & human.keys():
             raise ConfigError(f"human.responses: none of the {len(human)} judged scene ids in {path} (e.g. "
-                              f"{next(iter(human))!r}) is a scene of this config's datasets (e.g. {scene_id('test', 0)!r})")
+                              f"{next(iter(human))!r}) is a scene of this config's test sets "
+                              f"(e.g. {scene_id('test', 0)!r})")

@@ -93,7 +93,7 @@ def _foreign_responses(root: Path) -> str:
     ("data_sweep", None, ["tracking.uri=http://127.0.0.1:1"], ["tracking.uri=http://127.0.0.1:1"]),
     # a human-response file of other scenes would leave every human figure blank
     ("grid_sweep", None, ["human.responses={responses}"], ["human.responses: none of the 2 judged scene ids",
-                                                           "'foo-1'", "'test-000000'"]),
+                                                           "'foo-1'", "test sets (e.g. 'test-000000')"]),
     # where the human experiment writes
     ("human_experiment", None, ["export", "human.db={afile}/x.sqlite"], ["human.db:", "is a file, not a folder"]),
     ("human_experiment", None, ["export", "human.responses={afile}/out.csv"], ["human.responses:", "is a file"]),
