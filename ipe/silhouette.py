@@ -90,7 +90,8 @@ class SilhouetteRenderer:
     def render_windows(self, x, y, level, S: int, boxes: np.ndarray):
         """Single blocks (K,) at (x, y, level) in every view, with their pixel_boxes, each inside an
         S x S window that starts at its box (kept inside the image): hits (K, V, S, S) bool, rows
-        (K, V, S) and cols (K, V, S) of the window's pixels."""
+        (K, V, S) and cols (K, V, S) of the window's pixels. A block's hits depend on the block alone,
+        not on S."""
         W = self.width
         r0, c0 = np.minimum(boxes[..., 0], W - S), np.minimum(boxes[..., 2], W - S)
         ar = np.arange(S)
@@ -109,7 +110,11 @@ class SilhouetteRenderer:
             lo_k, hi_k = np.minimum(t1, t2), np.maximum(t1, t2)
             t_in = lo_k if t_in is None else np.maximum(t_in, lo_k)
             t_out = hi_k if t_out is None else np.minimum(t_out, hi_k)
-        return (t_out >= t_in) & (t_out > 0), rows, cols
+        # only pixels inside the block's own box: the float32 ray test can pass a pixel ~1e-6 px outside
+        # it, which a larger window (S is shared by a batch) would catch and a tight one cut
+        inside = ((rows >= boxes[..., 0:1]) & (rows < boxes[..., 1:2]))[..., :, None] & \
+            ((cols >= boxes[..., 2:3]) & (cols < boxes[..., 3:4]))[..., None, :]
+        return (t_out >= t_in) & (t_out > 0) & inside, rows, cols
 
     def flat_index(self, image, rows, cols) -> np.ndarray:
         """Index (K, V, S, S) into masks (B, V, W, W).ravel() of window pixels; image (K,) = tower."""

@@ -25,7 +25,8 @@ SATURATION_THRESHOLD = 40
 CROP_QUANTUM = 8
 # Bumped whenever a change can alter any inferred number, so stored posteriors are not reused across it
 # (2: the likelihood in float32 windows and re-rendered per changed block, 41f5fc6, whose posteriors the
-# cache did not yet tell apart; 3: each chain's crop its own, not the batch's, summed in float64).
+# cache did not yet tell apart; 3: each chain's crop its own, not the batch's, summed in float64, and
+# a block's hits confined to its own pixel box).
 REVISION = 3
 
 
@@ -140,16 +141,12 @@ class TowerLikelihood:
         return self._window_views[key]
 
     def _extents(self, boxes: np.ndarray, exists: np.ndarray):
-        """Each chain's crop (C,) r0, r1, c0, c1: the union of its existing blocks' pixel boxes
-        (boxes (C, M, V, 4), exists (C, M)) and a pixel more on every side (the boxes are computed in
-        float64, the hits in float32: a pixel on a box's edge may go either way); empty (r1 <= r0)
-        for a chain without blocks."""
+        """Each chain's crop (C,) r0, r1, c0, c1: the union of its existing blocks' pixel boxes (boxes
+        (C, M, V, 4), exists (C, M)), which hold all their hits; empty (r1 <= r0) for a chain without
+        blocks."""
         W = self.renderer.width
         b = np.where(exists[:, :, None, None], boxes, np.array([W, 0, W, 0]))
-        r0, r1, c0, c1 = b[..., 0].min((1, 2)), b[..., 1].max((1, 2)), b[..., 2].min((1, 2)), b[..., 3].max((1, 2))
-        some = r1 > r0
-        return (np.where(some, np.maximum(r0 - 1, 0), r0), np.where(some, np.minimum(r1 + 1, W), r1),
-                np.where(some, np.maximum(c0 - 1, 0), c0), np.where(some, np.minimum(c1 + 1, W), c1))
+        return b[..., 0].min((1, 2)), b[..., 1].max((1, 2)), b[..., 2].min((1, 2)), b[..., 3].max((1, 2))
 
     def _score(self, masks: np.ndarray, extents) -> np.ndarray:
         """log-likelihood (C,) of hypothesis masks (C, V, W, W) bool, no pixel outside its chain's

@@ -113,6 +113,30 @@ def test_incremental_likelihood_equals_rendering_from_scratch(renderer):
     assert res.accepted[:, MOVES.index("birth")].sum() + res.accepted[:, MOVES.index("death")].sum() > 0
 
 
+def test_a_blocks_mask_does_not_depend_on_the_window_it_is_rendered_in():
+    """Blocks whose box edge lies within 1e-7 px of a pixel row, rendered alone and beside a tower that
+    makes the batch's window side S twice as large: the same mask. Before, the float32 ray test could
+    pass a pixel just outside the box, kept by a large window and cut by a tight one (40 of these 100)."""
+    R = SilhouetteRenderer(CAMS, 64, 1.0, *pooled_offsets(2))
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        y, v = rng.normal(0, 0.4), int(rng.integers(0, 3))
+
+        def top(x):  # the box's top edge, in pixel rows
+            return R._pixel_boxes(np.array([x]), np.array([y]), np.array([0]))[2][0, v] - R.row_offset
+        x0 = rng.normal(0, 0.4)
+        target = np.floor(top(x0)) + 1e-7 * rng.random()
+        lo, hi = x0 - 1.0, x0 + 1.0
+        for _ in range(60):  # bisection: the edge just past a row
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if (top(mid) > target) == (top(lo) > target) else (lo, mid)
+        X = np.zeros((2, 6, 2))
+        X[0, 0], X[1, 5] = ((lo + hi) / 2, y), (4.0, 4.0)  # the second: a big box at level 5
+        alone = R.render(X[:1, :, 0], X[:1, :, 1], np.array([1]))[0]
+        beside = R.render(X[..., 0], X[..., 1], np.array([1, 6]))[0]
+        assert np.array_equal(alone, beside)
+
+
 def test_a_chain_does_not_depend_on_the_chains_beside_it(renderer):
     """A scene's chain gives bit-identical samples and log-likelihoods whether it runs alone, in a
     batch, or in another order within a batch: so a chunk's size and composition (vision.scenes_per_task,
