@@ -44,11 +44,17 @@ def _rows(summary, networks, not_run, published_rows, cols, ours):
     return rows
 
 
+def one_answer(metrics: dict) -> bool:
+    """The model gives one answer to every test image (0% on one class, 100% on the other): a training
+    that did not learn, e.g. AlexNet from scratch on a few hundred images, whose 50% is no result."""
+    return {round(metrics["test_acc_stable"], 6), round(metrics["test_acc_unstable"], 6)} == {0.0, 100.0}
+
+
 def _status(s: dict) -> str:
-    """'trained', or a warning when the network gives one answer to every test image (a training that
-    did not learn, e.g. AlexNet from scratch on a few hundred images: its 50% is no result)."""
-    if {round(s["test_acc_stable"], 6), round(s["test_acc_unstable"], 6)} == {0.0, 100.0}:
-        return "trained, but gives one answer to every test image"
+    """'trained', or a warning naming how many of the row's models give one answer to every image."""
+    k = s.get("n_one_answer", int(one_answer(s)))
+    if k:
+        return f"trained, but {k} of {s['n_models']} model(s) give one answer to every test image"
     return "trained"
 
 

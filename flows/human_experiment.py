@@ -36,23 +36,23 @@ def _setup(cfg):
         return build_design(cfg)
 
 
-def check_inputs(cfg):
+def check_inputs(cfg, command: str):
     check_datasets(cfg)
     preflight(cfg, cfg.human.datasets, tracking=False)
     check_writable("human.db", db_path(cfg))
-    check_writable("human.responses", responses_path(cfg))
+    if command == "export":  # serve only reads it (nothing), the analyses read it: it may be read-only there
+        check_writable("human.responses", responses_path(cfg))
 
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     command = argv.pop(0) if argv and argv[0] in COMMANDS else None
-    if command is None and argv and "=" not in argv[0] and argv[0] not in ("-h", "--help", "help"):
-        print(f"error: {argv[0]!r} is not a command: choose {' or '.join(COMMANDS)} (see --help)", file=sys.stderr)
+    if command is None and not any(a in ("-h", "--help", "help") for a in argv):
+        first = argv[0] if argv and "=" not in argv[0] else None
+        why = f"{first!r} is not a command: choose" if first else "name a command first:"
+        print(f"error: {why} {' or '.join(COMMANDS)} (see --help)", file=sys.stderr)
         raise SystemExit(2)
-    cfg = parse_cli(argv, __doc__, check_inputs)
-    if command is None:
-        print(f"error: name a command first: {' or '.join(COMMANDS)} (see --help)", file=sys.stderr)
-        raise SystemExit(2)
+    cfg = parse_cli(argv, __doc__, lambda c: check_inputs(c, command))
     from tasks.human_store import ResponseStore
     design = _setup(cfg)
     # a database made for another design: exit 2 naming human.db (the stimuli, if just made, stay valid)

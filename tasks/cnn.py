@@ -34,6 +34,7 @@ import torch
 from cnn.data import TrainStream, batches_per_worker, make_source, shard_sizes, subset_indices
 from cnn.evaluate import accuracy, predict
 from cnn.networks import AlexNet, load_pretrained, read_weights
+from cnn.report import one_answer
 from cnn.train import TrainSpec, epochs_for, new_model, new_optimizer, restore, state, train_epoch, unwrap
 from conf import Config, ConfigError
 from tasks import store
@@ -382,7 +383,8 @@ def summarize(records: list[dict]) -> dict:
     out = {}
     for (net, n), ms in sorted(groups.items()):
         keys = ms[0].keys()
-        out[(net, n)] = {"n_models": len(ms), **{k: float(np.mean([m[k] for m in ms])) for k in keys},
+        out[(net, n)] = {"n_models": len(ms), "n_one_answer": sum(one_answer(m) for m in ms),
+                         **{k: float(np.mean([m[k] for m in ms])) for k in keys},
                          **{f"{k}_sd": float(np.std([m[k] for m in ms])) for k in keys}}
     return out
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import urllib.request
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -62,7 +63,14 @@ def check_tracking(cfg: Config) -> None:
         else "data_root"
     u = urlparse(uri)
     if u.scheme in ("http", "https"):
-        port = u.port or (443 if u.scheme == "https" else 80)
+        try:
+            port = u.port or (443 if u.scheme == "https" else 80)
+        except ValueError as e:
+            raise ConfigError(f"{key}={uri}: {e}") from None
+        if not u.hostname:
+            raise ConfigError(f"{key}={uri}: no host")
+        if urllib.request.getproxies().get(u.scheme) and not urllib.request.proxy_bypass(u.hostname):
+            return  # reached through a proxy (as MLflow's requests does): not ours to test directly
         try:
             socket.create_connection((u.hostname, port), timeout=CONNECT_TIMEOUT_S).close()
         except OSError as e:

@@ -242,10 +242,14 @@ def test_only_the_papers_training_sizes_sit_beside_its_rows():
     assert rows[1]["paper_all"] == ""
     only_2000 = table2({("lenet", 2000): s}, ["lenet"], {}, published_results())
     assert only_2000[0]["paper_row"] == "" and only_2000[0]["status"] == "trained"
-    # a network that answers 'fall' to every image is flagged, not shown as a plain 50%
-    always_fall = {**s, "test_acc_stable": 0.0, "test_acc_unstable": 100.0, "test_acc_all": 50.0}
-    assert table2({("alexnet", 500): always_fall}, ["alexnet"], {}, published_results())[0]["status"] == \
-        "trained, but gives one answer to every test image"
+    # a network that answers 'fall' to every image is flagged, not shown as a plain 50%; counted per model
+    from tasks.cnn import summarize
+    always_fall = {"test_acc_stable": 0.0, "test_acc_unstable": 100.0, "test_acc_all": 50.0}
+    records = [{"network": "alexnet", "train_size": 500, "metrics": m} for m in (always_fall, s, always_fall)]
+    summary = summarize([{**r, "metrics": {k: r["metrics"][k] for k in always_fall}} for r in records])
+    assert summary[("alexnet", 500)]["n_one_answer"] == 2
+    assert table2(summary, ["alexnet"], {}, published_results())[0]["status"] == \
+        "trained, but 2 of 3 model(s) give one answer to every test image"
 
 
 def test_experiments_3_and_4_say_which_cnns_are_not_trained_yet(data_root):

@@ -100,7 +100,9 @@ def _foreign_responses(root: Path) -> str:
     ("human_experiment", None, ["srve"], ["'srve' is not a command: choose serve or export"]),
 ])
 def test_what_the_config_points_at_is_checked_before_any_work(flow, make, args, words, tmp_path, ray_session,
-                                                              capsys):
+                                                              capsys, monkeypatch):
+    for var in ("HTTP_PROXY", "http_proxy", "HTTPS_PROXY", "https_proxy"):
+        monkeypatch.delenv(var, raising=False)  # the tracking check leaves proxied servers alone (below)
     root = tmp_path / "data"
     if make:
         make(root)
@@ -143,3 +145,29 @@ def test_calibrate_help_shows_the_profile_asked_for(capsys):
     assert stop.value.code == 0
     out = capsys.readouterr().out
     assert "stimuli.n_test" in out and "1000" in out.split("stimuli.n_test", 1)[1].split("\n", 1)[0]
+
+
+def test_serve_does_not_need_to_write_the_response_file(tmp_path):
+    """Only export writes human.responses; the analyses and serve may see it read-only."""
+    import human_experiment
+    from conf import ConfigError, config_from_argv
+    cfg = config_from_argv([f"data_root={tmp_path / 'data'}", f"human.responses={_file(tmp_path / 'afile')}/out.csv"])
+    human_experiment.check_inputs(cfg, "serve")
+    with pytest.raises(ConfigError, match="human.responses: .* is a file, not a folder"):
+        human_experiment.check_inputs(cfg, "export")
+
+
+def test_the_tracking_check_leaves_proxied_servers_alone_and_names_a_bad_port(tmp_path, monkeypatch):
+    from conf import ConfigError, config_from_argv
+    from tasks.preflight import check_tracking
+    cfg = config_from_argv([f"data_root={tmp_path}", "tracking.uri=http://127.0.0.1:1"])
+    monkeypatch.setenv("HTTP_PROXY", "http://proxy.invalid:3128")
+    monkeypatch.delenv("NO_PROXY", raising=False)
+    monkeypatch.delenv("no_proxy", raising=False)
+    check_tracking(cfg)  # through the proxy: MLflow's requests would not connect directly
+    monkeypatch.setenv("NO_PROXY", "127.0.0.1")
+    with pytest.raises(ConfigError, match="no MLflow server answered"):
+        check_tracking(cfg)
+    bad = config_from_argv([f"data_root={tmp_path}", "tracking.uri=http://host:99999999"])
+    with pytest.raises(ConfigError, match="tracking.uri=http://host:99999999: Port out of range"):
+        check_tracking(bad)
