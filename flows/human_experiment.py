@@ -40,7 +40,7 @@ def check_inputs(cfg, command: str):
     check_datasets(cfg)
     preflight(cfg, cfg.human.datasets, tracking=False)
     check_writable("human.db", db_path(cfg))
-    if command == "export":  # serve only reads it (nothing), the analyses read it: it may be read-only there
+    if command == "export":  # only export writes it (serve never opens it, the analyses read it)
         check_writable("human.responses", responses_path(cfg))
 
 
