@@ -38,11 +38,10 @@ def perceptions(cfg: Config, geometry: pa.Table, progress: bool) -> tuple[dict, 
     data = dataset_fingerprint(cfg, DATASET)
     out, vision = {"ipe_perfect": (perfect_scenes(geometry), data)}, {}
     if "ipe" in cfg.grid.models:
-        from tasks.vision import physics_scenes, report_unread, run_vision, vision_accuracy, vision_dir
-        samples, per_scene = run_vision(cfg, DATASET)  # once per scene
+        from tasks.vision import inferred_scenes, vision_accuracy
+        scenes, digest, samples, per_scene = inferred_scenes(cfg, DATASET)  # the vision once per scene
         vision = vision_accuracy(samples, per_scene, geometry)
-        report_unread(per_scene, DATASET)
-        out["ipe"] = (physics_scenes(samples, cfg.physics.n_runs), vision_dir(cfg, DATASET).name)
+        out["ipe"] = (scenes, digest)
     return {m: out[m] for m in cfg.grid.models}, vision
 
 

@@ -20,10 +20,8 @@ def ipe_predictions(cfg: Config, name: str, model: str = "ipe", progress: bool =
     """Predictions of the IPE (model 'ipe': inferred geometry; 'ipe_perfect': true geometry) on a set."""
     ensure_datasets(cfg, [name], progress=progress)
     if model == "ipe":
-        from tasks.vision import physics_scenes, report_unread, run_vision, vision_dir
-        samples, per_scene = run_vision(cfg, name)
-        report_unread(per_scene, name)
-        scenes, digest = physics_scenes(samples, cfg.physics.n_runs), vision_dir(cfg, name).name
+        from tasks.vision import inferred_scenes
+        scenes, digest, _, _ = inferred_scenes(cfg, name)
     else:
         scenes, digest = perfect_scenes(read_dataset(cfg, name, GEOMETRY_COLUMNS)), dataset_fingerprint(cfg, name)
     cell = (float(cfg.grid.chosen_sigma), float(cfg.grid.chosen_phi))

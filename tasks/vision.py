@@ -200,6 +200,14 @@ def report_unread(per_scene: pa.Table, name: str) -> list[str]:
     return [r["scene_id"] for r in failed]
 
 
+def inferred_scenes(cfg: Config, name: str):
+    """The full IPE's input on set `name`: (scenes [(scene_id, towers)] for the physics, the digest of the
+    posterior they come from, samples, per_scene); the scenes the vision could not read are named."""
+    samples, per_scene = run_vision(cfg, name)
+    report_unread(per_scene, name)
+    return physics_scenes(samples, cfg.physics.n_runs), vision_dir(cfg, name).name, samples, per_scene
+
+
 def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, list]]:
     """The physics sweep's input: per scene, n_per_scene posterior samples, evenly spaced through the
     chain (deterministic; samples are reused in order when a scene has fewer)."""
