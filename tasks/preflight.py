@@ -19,6 +19,15 @@ from conf import Config, ConfigError
 CONNECT_TIMEOUT_S = 5.0
 
 
+def refused(host: str, port: int) -> str | None:
+    """Why host:port takes no TCP connection within CONNECT_TIMEOUT_S ('host:port: reason'), or None."""
+    try:
+        socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as e:
+        return f"{host}:{port}: {e.strerror or e}"
+    return None
+
+
 def check_writable(key: str, path: Path, folder: bool = False) -> None:
     """`path` (a file, or a folder) can be created or written: nothing in its way that is not a folder,
     and its first existing folder writable."""
@@ -71,11 +80,10 @@ def check_tracking(cfg: Config) -> None:
             raise ConfigError(f"{key}={uri}: no host")
         if urllib.request.getproxies().get(u.scheme) and not urllib.request.proxy_bypass(u.hostname):
             return  # reached through a proxy (as MLflow's requests does): not ours to test directly
-        try:
-            socket.create_connection((u.hostname, port), timeout=CONNECT_TIMEOUT_S).close()
-        except OSError as e:
-            raise ConfigError(f"{key}={uri}: no MLflow server answered ({u.hostname}:{port}: {e.strerror or e}); "
-                              "leave tracking.uri empty for a local store under data_root") from None
+        why = refused(u.hostname, port)
+        if why:
+            raise ConfigError(f"{key}={uri}: no MLflow server answered ({why}); "
+                              "leave tracking.uri empty for a local store under data_root")
     elif u.scheme == "sqlite" and u.path not in ("", "/", "/:memory:"):
         check_writable(key, Path(u.path[1:]))  # sqlite:///rel.db, sqlite:////abs.db
 

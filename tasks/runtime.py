@@ -2,13 +2,11 @@
 from __future__ import annotations
 
 import os
-import socket
 
 import ray
 
 from conf import ConfigError
-
-CONNECT_TIMEOUT_S = 5.0
+from tasks.preflight import refused
 
 
 def init_ray(ray_conf) -> None:
@@ -39,8 +37,4 @@ def _unreachable(address: str) -> str | None:
     host, sep, port = address.removeprefix("ray://").rpartition(":")
     if not sep or not host or not port.isdigit():
         return None
-    try:
-        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S).close()
-    except OSError as e:
-        return f"{host}:{port}: {e.strerror or e}"
-    return None
+    return refused(host, int(port))
