@@ -17,7 +17,7 @@ docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
 import secrets
 import sys
 
-from conf.cli import checked, parse_cli
+from conf.cli import checked, help_if_asked, parse_cli
 from tasks.human_design import build_design, check_datasets, db_path, load_images
 from tasks.preflight import check_writable, preflight
 from tasks.responses import responses_path
@@ -47,7 +47,8 @@ def check_inputs(cfg, command: str):
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     command = argv.pop(0) if argv and argv[0] in COMMANDS else None
-    if command is None and not any(a in ("-h", "--help", "help") for a in argv):
+    help_if_asked(argv, __doc__)
+    if command is None:
         first = argv[0] if argv and "=" not in argv[0] else None
         why = f"{first!r} is not a command: choose" if first else "name a command first:"
         print(f"error: {why} {' or '.join(COMMANDS)} (see --help)", file=sys.stderr)
