@@ -190,13 +190,19 @@ def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[
             pa.concat_tables([pq.read_table(p[1], schema=SCENES_SCHEMA) for p in parts]))
 
 
-def report_unread(per_scene: pa.Table, name: str) -> list[str]:
-    """Prints, once, the scenes of set `name` the vision could not read (they have no samples, so
-    the full IPE leaves them out) and returns their ids."""
+_NAMED: set[str] = set()  # the posteriors (vision folders) whose unread scenes this process has named
+
+
+def report_unread(per_scene: pa.Table, name: str, posterior: str | None = None) -> list[str]:
+    """Prints the scenes of set `name` the vision could not read (they have no samples, so the full IPE
+    leaves them out) and returns their ids. Printed once per `posterior` (its vision folder's name) in a
+    process: the paper flow reads the test set's posterior for Experiment 1 and again for the tables."""
     failed = [r for r in per_scene.to_pylist() if r["status"] != "ok"]
-    if failed:
+    if failed and (posterior is None or posterior not in _NAMED):
         print(f"vision: {len(failed)} scene(s) of {name} could not be read and are left out of the full IPE: "
               + "; ".join(r["error"] for r in failed[:5]))
+    if posterior is not None:
+        _NAMED.add(posterior)
     return [r["scene_id"] for r in failed]
 
 
@@ -204,8 +210,9 @@ def inferred_scenes(cfg: Config, name: str):
     """The full IPE's input on set `name`: (scenes [(scene_id, towers)] for the physics, the digest of the
     posterior they come from, samples, per_scene); the scenes the vision could not read are named."""
     samples, per_scene = run_vision(cfg, name)
-    report_unread(per_scene, name)
-    return physics_scenes(samples, cfg.physics.n_runs), vision_dir(cfg, name).name, samples, per_scene
+    digest = vision_dir(cfg, name).name
+    report_unread(per_scene, name, posterior=digest)
+    return physics_scenes(samples, cfg.physics.n_runs), digest, samples, per_scene
 
 
 def physics_scenes(samples: pa.Table, n_per_scene: int = 20) -> list[tuple[str, list]]:

@@ -37,6 +37,13 @@ def test_unread_scenes_are_named_once(capsys):
     out = capsys.readouterr().out
     assert out.count("vision: 1 scene(s) of transfer3 could not be read") == 1 and "view1_png" in out
     assert report_unread(per_scene.slice(0, 1), "test") == [] and capsys.readouterr().out == ""
+    # the same posterior read twice in one process (the paper flow's test set) is named once
+    for _ in range(2):
+        assert report_unread(per_scene, "test", posterior="test-posterior-1") == ["b"]
+    assert capsys.readouterr().out.count("could not be read") == 1
+    assert report_unread(per_scene, "test", posterior="test-posterior-2") == ["b"]
+    assert capsys.readouterr().out.count("could not be read") == 1
+
 
 def test_vision_accuracy_scores_counts_and_posterior_means():
     """Two scenes: one recovered with 2 cm and 4 cm errors on its upper blocks; one whose posterior
