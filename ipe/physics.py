@@ -39,8 +39,9 @@ REST_SPEED = 1e-2
 REST_CHECKS = 3
 CHECK_EVERY = 2     # steps between early-stop checks (20 ms at the paper's dt)
 # Bumped whenever a change can alter any simulated number, so stored predictions are not reused across it
-# (2: a fresh world per call of simulate_falls, see _World, and runs with identical inputs simulated once).
-REVISION = 2
+# (2: a fresh world per call of simulate_falls, see _World; 3: runs with identical inputs simulated once,
+# d0b80ee, which changed the sigma = 0 cells after 2 was set and did not bump it).
+REVISION = 3
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,9 @@ from PIL import Image
 
 from ipe.camera import Camera
 
-RENDERER_VERSION = 2  # 2: the field painted, with its walls; part of every stimulus dataset's digest
+# Part of every stimulus dataset's digest; bumped whenever a change can alter a pixel (2: the field painted,
+# with its walls; 3: render.walls=false tiled with the wall regions told apart, 133f139, after 2 was set).
+RENDERER_VERSION = 3
 FIELD_HALF = 15.0  # the 30 x 30 m field
 WALL_HEIGHT = 4.0
 LIGHT_POSITION = (4.0, 6.0, 16.0)  # one light, 16 m high

@@ -25,9 +25,10 @@ SATURATION_THRESHOLD = 40
 CROP_QUANTUM = 8
 # Bumped whenever a change can alter any inferred number, so stored posteriors are not reused across it
 # (2: the likelihood in float32 windows and re-rendered per changed block, 41f5fc6, whose posteriors the
-# cache did not yet tell apart; 3: each chain's crop its own, not the batch's, summed in float64, and
-# a block's hits confined to its own pixel box).
-REVISION = 3
+# cache did not yet tell apart; 3: each chain's crop its own, not the batch's; 4: those crops summed
+# row by row in float64 and a block's hits confined to its own pixel box, b47cc08 and 3d203c5, which
+# changed posteriors after 3 was set and did not bump it).
+REVISION = 4
 
 
 class ObservationError(ValueError):
