@@ -2,7 +2,9 @@
 
 Images are decoded batch by batch from the shards' `image_png` column; only a subset small enough for
 `cache_mb` keeps its decoded (resized, uint8) pixels between epochs. Every order and every flip comes from
-`rng_for(seed, ..., epoch)`, so epoch e is the same whether or not the run was interrupted before it.
+`rng_for(seed, ..., epoch)`, so epoch e is the same whether or not the run was interrupted before it, and
+neither depends on how the pool is split into shards, on whether the subset is cached, or on how many
+data-parallel workers share the batches: those are speed settings, not part of the experiment.
 """
 from __future__ import annotations
 
@@ -90,33 +92,49 @@ def iter_in_order(source: Source, size: int, batch_size: int, with_ids: bool = F
             yield (x, y, d["scene_id"][a:a + batch_size]) if with_ids else (x, y)
 
 
-def batches_per_worker(n_items: int, batch_size: int, world: int = 1) -> int:
-    """Batches each of `world` data-parallel workers takes in an epoch: SGD steps per epoch."""
-    n = -(-n_items // batch_size)
-    return n // world if world > 1 else n
+# Items shuffled together when streaming: an epoch visits windows of this many consecutive items of the
+# subset (in scene order) in a random order, each shuffled; the PNG bytes of one window are held at a
+# time (~4 shards of the paper's 1,000 scenes). A cached subset is ordered the same way.
+SHUFFLE_WINDOW = 4096
+
+
+def batches_per_epoch(n_items: int, batch_size: int) -> int:
+    """SGD steps per epoch (the last batch may be short), whatever the number of workers sharing them."""
+    return -(-n_items // batch_size)
+
+
+def rank_slice(n: int, rank: int, world: int) -> slice:
+    """Worker `rank`'s share of a batch of n items: consecutive, sizes differing by at most one (an empty
+    share when n < world; the worker then adds nothing to that step's gradient)."""
+    return slice(rank * n // world, (rank + 1) * n // world)
 
 
 class TrainStream(IterableDataset):
-    """Shuffled, optionally mirrored training batches of a Source for one epoch (`set_epoch` picks it).
+    """Shuffled, optionally mirrored training batches of a Source for one epoch (`set_epoch` picks it),
+    as (x uint8, fall labels, n) with n the size of the whole batch.
 
     Mirroring a tower left-right keeps its stability, so a random horizontal flip is a label-preserving
-    augmentation. With `rank`/`world` each data-parallel worker takes every world-th batch, and all take the
-    same number of batches (DDP steps in lockstep)."""
+    augmentation. With `rank`/`world` the batch of `batch_size` items is split among the data-parallel
+    workers (rank_slice): every worker takes a share of every batch, so all step in lockstep, and the
+    batches, their order and their flips are the single worker's."""
 
     def __init__(self, source: Source, size: int, batch_size: int, seed_parts: tuple, augment: bool = True,
-                 cache_mb: float = 1024.0, shuffle_shards: int = 8, rank: int = 0, world: int = 1):
+                 cache_mb: float = 1024.0, window: int = SHUFFLE_WINDOW, rank: int = 0, world: int = 1):
+        if not 0 <= rank < world:
+            raise ValueError(f"rank {rank} is not one of world {world}'s workers")
         self.source, self.size, self.batch_size = source, size, batch_size
-        self.seed_parts, self.augment = tuple(seed_parts), augment
-        self.shuffle_shards, self.rank, self.world = shuffle_shards, rank, world
+        self.seed_parts, self.augment, self.window = tuple(seed_parts), augment, window
+        self.rank, self.world = rank, world
         self.epoch = 0
         self.cached = len(source) * 3 * size * size <= cache_mb * 2**20
+        self._starts = np.cumsum([0] + [len(r) for r in source.rows])  # each shard's first item
         self._pixels = self._labels = None
 
     def set_epoch(self, epoch: int):
         self.epoch = epoch
 
     def n_batches(self) -> int:
-        return batches_per_worker(len(self.source), self.batch_size, self.world)
+        return batches_per_epoch(len(self.source), self.batch_size)
 
     def _fill_cache(self):
         xs, ys = [], []
@@ -125,55 +143,60 @@ class TrainStream(IterableDataset):
             ys.append(y)
         self._pixels, self._labels = torch.cat(xs), torch.cat(ys)
 
-    def _windows(self, rng):
-        """Groups of rows shuffled together: the cached subset as one group, else `shuffle_shards` shards at a
-        time, of which only the chosen rows' PNG bytes are held (decoding happens per batch)."""
-        if self.cached:
-            if self._pixels is None:
-                self._fill_cache()
-            yield rng.permutation(len(self._labels))
-            return
-        order = [i for i in rng.permutation(len(self.source.files)) if self.source.rows[i]]
-        for a in range(0, len(order), self.shuffle_shards):
-            pngs, labels = [], []
-            for i in order[a:a + self.shuffle_shards]:
-                d = read_rows(self.source.files[i], self.source.rows[i])
+    def _read(self, a: int, b: int):
+        """PNG bytes and fall labels of items a..b-1, each shard they lie in read once."""
+        pngs, labels = [], []
+        for i, (s, e) in enumerate(zip(self._starts[:-1], self._starts[1:])):
+            lo, hi = max(a, s), min(b, e)
+            if lo < hi:
+                d = read_rows(self.source.files[i], self.source.rows[i][lo - s:hi - s])
                 pngs += d["image_png"]
-                labels += [not s for s in d["stable"]]
-            perm = rng.permutation(len(pngs))
-            yield [(pngs[j], labels[j]) for j in perm]
+                labels += [not st for st in d["stable"]]
+        return pngs, labels
+
+    def _items(self, rng):
+        """The epoch's items in order: windows of `window` consecutive items in a random order, each
+        shuffled. Cached: the items' indices; streamed: (png, label) pairs, one window's bytes at a time."""
+        n = len(self.source)
+        for a in rng.permutation(np.arange(0, n, self.window)).tolist():
+            b = min(a + self.window, n)
+            perm = rng.permutation(b - a)
+            if self.cached:
+                if self._pixels is None:
+                    self._fill_cache()
+                yield from (a + perm).tolist()
+            else:
+                pngs, labels = self._read(a, b)
+                yield from ((pngs[j], labels[j]) for j in perm.tolist())
 
     def _load(self, part):
         if self.cached:
             idx = torch.as_tensor(np.asarray(part, dtype=np.int64))
             return self._pixels[idx], self._labels[idx]
+        if not part:
+            return torch.empty((0, 3, self.size, self.size), dtype=torch.uint8), torch.empty(0, dtype=torch.long)
         return (torch.from_numpy(np.stack([decode(p, self.size) for p, _ in part])),
                 torch.tensor([lab for _, lab in part], dtype=torch.long))
 
     def _parts(self, rng):
         """Lists of batch_size items (the last may be shorter); batches run across window boundaries."""
         part = []
-        for window in self._windows(rng):
-            for item in window:
-                part.append(item)
-                if len(part) == self.batch_size:
-                    yield part
-                    part = []
+        for item in self._items(rng):
+            part.append(item)
+            if len(part) == self.batch_size:
+                yield part
+                part = []
         if part:
             yield part
 
     def __iter__(self):
         rng = rng_for(*self.seed_parts, "shuffle", self.epoch)
         flips = rng_for(*self.seed_parts, "flip", self.epoch)
-        limit = self.n_batches() * self.world
-        for b, part in enumerate(self._parts(rng)):
-            if b >= limit:
-                return
+        for part in self._parts(rng):
             flip = torch.from_numpy(flips.random(len(part)) < 0.5) if self.augment else None
-            if b % self.world != self.rank:  # another worker's batch: skip it undecoded
-                continue
-            x, y = self._load(part)
-            if flip is not None and flip.any():
+            share = rank_slice(len(part), self.rank, self.world)  # only this worker's items are decoded
+            x, y = self._load(part[share])
+            if flip is not None and flip[share].any():
                 x = x.clone()
-                x[flip] = x[flip].flip(-1)
-            yield x, y
+                x[flip[share]] = x[flip[share]].flip(-1)
+            yield x, y, len(part)

@@ -36,6 +36,29 @@ class LeNet(nn.Module):
         return self.classifier(self.features(x))
 
 
+class AdaptiveAvgPool(nn.Module):
+    """nn.AdaptiveAvgPool2d((out, out)) as two small matmuls: PyTorch's bins (bin i of n inputs covers
+    floor(i n / out) .. ceil((i + 1) n / out) - 1), the same averages. Why: AdaptiveAvgPool2d's backward on
+    a GPU adds into each input pixel with atomics, in no fixed order, and has no deterministic mode, so a
+    resumed GPU training would not repeat the uninterrupted one; a matmul's backward does (with
+    torch.use_deterministic_algorithms, as tasks/cnn.py's workers set). No parameters: state dicts are
+    unchanged."""
+
+    def __init__(self, out: int):
+        super().__init__()
+        self.out = out
+
+    def _bins(self, n: int, like: torch.Tensor) -> torch.Tensor:
+        m = torch.zeros(self.out, n, dtype=like.dtype, device=like.device)
+        for i in range(self.out):
+            a, b = i * n // self.out, -(-(i + 1) * n // self.out)
+            m[i, a:b] = 1.0 / (b - a)
+        return m
+
+    def forward(self, x):
+        return self._bins(x.shape[-2], x) @ x @ self._bins(x.shape[-1], x).T
+
+
 class AlexNet(nn.Module):
     """Krizhevsky et al. (2012) in torchvision's single-tower form: 5 conv, 3 FC layers. The adaptive pool to
     6x6 lets it take inputs smaller than 224 px (the FC layers are then the same shape as ImageNet's)."""
@@ -51,7 +74,7 @@ class AlexNet(nn.Module):
             nn.Conv2d(384, 256, kernel_size=3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(256, 256, kernel_size=3, padding=1), nn.ReLU(inplace=True),
             nn.MaxPool2d(kernel_size=3, stride=2))
-        self.avgpool = nn.AdaptiveAvgPool2d((6, 6))
+        self.avgpool = AdaptiveAvgPool(6)
         self.classifier = nn.Sequential(
             nn.Dropout(p=dropout), nn.Linear(256 * 6 * 6, 4096), nn.ReLU(inplace=True),
             nn.Dropout(p=dropout), nn.Linear(4096, 4096), nn.ReLU(inplace=True),

@@ -1,8 +1,14 @@
 """Plain-PyTorch SGD training, one epoch at a time, with a state that resumes exactly.
 
 Randomness: the initial weights come from torch seeded by (seed, network, size, subset, 'init'); dropout in
-epoch e from (..., 'dropout', e); data order and flips from the stream's (..., e). So a run resumed from the
-end of epoch k continues bit for bit like an uninterrupted one (on the same device and thread count).
+epoch e on worker r from (..., 'dropout', e, r); data order and flips from the stream's (..., e). So a run
+resumed from the end of epoch k continues bit for bit like an uninterrupted one (on the same device, thread
+count and number of workers).
+
+Data parallel: each of the `world` workers takes a share of every batch (cnn.data.rank_slice) and its loss
+is its share's summed loss times world / (batch size); DDP averages the workers' gradients, so each step
+follows the gradient of the whole batch's mean loss, as one worker's would. The batch size, the steps per
+epoch and the schedule are the experiment's, not the cluster's.
 """
 from __future__ import annotations
 
@@ -13,7 +19,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from cnn.data import batches_per_worker, to_input
+from cnn.data import batches_per_epoch, to_input
 from cnn.networks import build
 from ipe.seeding import derive_seed
 
@@ -52,12 +58,11 @@ class TrainSpec:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
 
-def epochs_for(size: int, batch_size: int, epochs: int, min_steps: int, world: int = 1) -> int:
-    """`epochs` passes, or more for small sets so that every model gets at least `min_steps` SGD steps
-    (steps of the `world` data-parallel workers, which each take a share of an epoch's batches)."""
-    per_epoch = batches_per_worker(size, batch_size, world)
+def epochs_for(size: int, batch_size: int, epochs: int, min_steps: int) -> int:
+    """`epochs` passes, or more for small sets so that every model gets at least `min_steps` SGD steps."""
+    per_epoch = batches_per_epoch(size, batch_size)
     if per_epoch < 1:
-        raise ValueError(f"{size} images in batches of {batch_size} leave no SGD step for each of {world} workers")
+        raise ValueError(f"{size} images leave no SGD step")
     return max(epochs, math.ceil(min_steps / per_epoch))
 
 
@@ -80,33 +85,34 @@ def lr_at(spec: TrainSpec, step: int) -> float:
 
 
 def train_epoch(spec: TrainSpec, model: nn.Module, opt: torch.optim.Optimizer, batches, epoch: int, step: int,
-                device="cpu") -> tuple[dict, int]:
-    """One pass over `batches` (uint8 images, fall labels). Returns the epoch's metrics and the next step."""
+                device="cpu", rank: int = 0, world: int = 1) -> tuple[dict, int]:
+    """One pass over `batches` (uint8 images, fall labels, size of the whole batch: this worker's share of
+    it). Returns the epoch's metrics (of this worker's shares) and the next step."""
     model.train()
-    torch.manual_seed(derive_seed(*spec.seed_parts, "dropout", epoch))
-    loss_sum, correct, n, clipped, t0 = 0.0, 0, 0, 0, time.perf_counter()
+    torch.manual_seed(derive_seed(*spec.seed_parts, "dropout", epoch, rank))
+    loss_sum, correct, n, steps, clipped, t0 = 0.0, 0, 0, 0, 0, time.perf_counter()
     params = [p for p in model.parameters() if p.requires_grad]
-    for x, y in batches:
+    for x, y, n_batch in batches:
         x, y = to_input(x).to(device), y.to(device)
         for g in opt.param_groups:
             g["lr"] = lr_at(spec, step)
         opt.zero_grad(set_to_none=True)
         logits = model(x)
-        loss = nn.functional.cross_entropy(logits, y)
-        if not torch.isfinite(loss):
-            raise DivergedError(f"{spec.network}: loss is {loss.item()} at epoch {epoch}, step {step} "
+        summed = nn.functional.cross_entropy(logits, y, reduction="sum")
+        if not torch.isfinite(summed):
+            raise DivergedError(f"{spec.network}: loss is {summed.item()} at epoch {epoch}, step {step} "
                                 f"(lr {lr_at(spec, step):g}); lower the lr or raise warmup_steps/clip_norm")
-        loss.backward()
+        (summed / (n_batch / world)).backward()  # DDP's mean over workers makes it the batch's mean loss
         if spec.clip_norm:
             norm = nn.utils.clip_grad_norm_(params, spec.clip_norm)
             clipped += int(norm > spec.clip_norm)
         opt.step()
-        loss_sum += loss.item() * len(y)
+        loss_sum += summed.item()
         correct += int((logits.argmax(1) == y).sum())
-        n, step = n + len(y), step + 1
+        n, steps, step = n + len(y), steps + 1, step + 1
     seconds = time.perf_counter() - t0
     return {"train_loss": loss_sum / max(n, 1), "train_acc": correct / max(n, 1), "lr": lr_at(spec, step - 1),
-            "clipped_frac": clipped / max(math.ceil(n / spec.batch_size), 1), "epoch_seconds": seconds,
+            "clipped_frac": clipped / max(steps, 1), "epoch_seconds": seconds,
             "images_per_s": n / seconds if seconds else 0.0, "images": n}, step
 
 

@@ -31,7 +31,7 @@ import ray.train
 import ray.train.torch
 import torch
 
-from cnn.data import TrainStream, batches_per_worker, make_source, shard_sizes, subset_indices
+from cnn.data import TrainStream, batches_per_epoch, make_source, shard_sizes, subset_indices
 from cnn.evaluate import accuracy, predict
 from cnn.networks import AlexNet, load_pretrained, read_weights
 from cnn.report import one_answer
@@ -41,8 +41,10 @@ from tasks import store
 from tasks.stimuli import dataset_files, dataset_fingerprint
 
 # Bumped whenever a change can alter trained weights or predictions, so stored trainings are not reused
-# across it (1: world size, threads, device and the weights file's content joined the training's digest).
-CNN_REVISION = 1
+# across it (1: world size, threads, device and the weights file's content joined the training's digest;
+# 2: workers share every batch instead of each taking whole batches, the shuffle in fixed windows of the
+# subset instead of by shard, dropout seeded per worker, the adaptive pool as matmuls, the device used).
+CNN_REVISION = 2
 EVAL_SETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "boundary_unstable",
              "transfer3", "transfer5")
 PRED_SCHEMA = pa.schema([("scene_id", pa.string()), ("dataset", pa.string()), ("model", pa.string()),
@@ -64,6 +66,10 @@ class Trial:
 # ------------------------------------------------------------------ config and plan (before any compute)
 
 def sizes(cfg: Config) -> list[int]:
+    if cfg.cnn.num_workers > cfg.cnn.batch_size:
+        raise ConfigError(f"cnn.num_workers: {cfg.cnn.num_workers} workers share each batch of {cfg.cnn.batch_size} "
+                          f"images (cnn.batch_size), so some would have none; use at most {cfg.cnn.batch_size} "
+                          "workers or a larger cnn.batch_size")
     out = []
     for i, s in enumerate(cfg.cnn.sizes):
         if s != int(s):
@@ -71,10 +77,6 @@ def sizes(cfg: Config) -> list[int]:
         if s > cfg.stimuli.n_train:
             raise ConfigError(f"cnn.sizes[{i}]: {int(s)} is larger than the training pool "
                               f"(stimuli.n_train = {cfg.stimuli.n_train})")
-        if batches_per_worker(int(s), cfg.cnn.batch_size, cfg.cnn.num_workers) < 1:
-            raise ConfigError(f"cnn.num_workers: {cfg.cnn.num_workers} workers leave no SGD step to each for a training "
-                              f"set of {int(s)} (cnn.sizes[{i}]) in batches of {cfg.cnn.batch_size} (cnn.batch_size); "
-                              f"use at most {batches_per_worker(int(s), cfg.cnn.batch_size)} workers")
         out.append(int(s))
     return sorted(out)  # a size listed twice is a config error already
 
@@ -112,12 +114,12 @@ def plan(cfg: Config) -> tuple[list[Trial], dict[str, str]]:
 def train_spec(cfg: Config, t: Trial) -> TrainSpec:
     c = cfg.cnn
     lr = {"lenet": c.lr_lenet, "alexnet": c.lr_alexnet, "alexnet_pretrained": c.lr_finetune}[t.network]
-    epochs = epochs_for(t.size, c.batch_size, c.epochs, c.min_steps, c.num_workers)
+    epochs = epochs_for(t.size, c.batch_size, c.epochs, c.min_steps)
     return TrainSpec(network=t.network, image_size=c.lenet_size if t.network == "lenet" else c.alexnet_size,
                      lr=lr, momentum=c.momentum, weight_decay=c.weight_decay, batch_size=c.batch_size,
                      epochs=epochs, warmup_steps=c.warmup_steps, clip_norm=c.clip_norm, augment=c.augment,
                      seed_parts=(cfg.seed, t.network, t.size, t.subset), lr_schedule=c.lr_schedule,
-                     total_steps=epochs * batches_per_worker(t.size, c.batch_size, c.num_workers))
+                     total_steps=epochs * batches_per_epoch(t.size, c.batch_size))
 
 
 def use_gpu(cfg: Config) -> bool:
@@ -136,14 +138,15 @@ def concurrency(cfg: Config, gpu: bool) -> int:
     return max(1, int(res.get("CPU", 1)) // (cfg.cnn.num_workers * cfg.cnn.cpus_per_worker))
 
 
-def train_digest(cfg: Config, t: Trial, spec: TrainSpec) -> str:
-    """What the trained weights depend on: the spec, the pool, the workers that split the batches and their
-    threads and device (the same arithmetic gives the same bits), the weights file's content. Names the
-    Ray Train run, so an interrupted training resumes even if the evaluation sets changed meanwhile."""
+def train_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
+    """What the trained weights depend on: the spec, the pool, the workers that share the batches and their
+    threads and the device they use (`gpu`, resolved from cnn.device: the same arithmetic gives the same
+    bits), the weights file's content. Names the Ray Train run, so an interrupted training resumes even if
+    the evaluation sets changed meanwhile, and never on another kind of device."""
     c = cfg.cnn
     recipe = {"spec": spec.as_params(), "trial": [t.network, t.size, t.subset],
               "pool": dataset_fingerprint(cfg, "train"), "cache_mb": c.cache_mb, "revision": CNN_REVISION,
-              "workers": [c.num_workers, c.cpus_per_worker, c.device],
+              "workers": [c.num_workers, c.cpus_per_worker, "gpu" if gpu else "cpu"],
               "weights": file_digest(c.pretrained_weights) if t.network == "alexnet_pretrained" else ""}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -164,10 +167,22 @@ def file_digest(path: str) -> str:
     return _file_digest(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
 
 
-def trial_digest(cfg: Config, t: Trial, spec: TrainSpec) -> str:
+def trial_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
     """What a training's record depends on: its weights and the evaluation sets."""
-    recipe = {"train": train_digest(cfg, t, spec), "eval": {n: dataset_fingerprint(cfg, n) for n in EVAL_SETS}}
+    recipe = {"train": train_digest(cfg, t, spec, gpu), "eval": {n: dataset_fingerprint(cfg, n) for n in EVAL_SETS}}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def trained_predictions(cfg: Config, t: Trial) -> Path | None:
+    """The stored predictions of training `t` under this config: of the device this cluster would train on
+    (the CPU when Ray is not running), else of the other one; None if neither has been trained."""
+    spec = train_spec(cfg, t)
+    first = use_gpu(cfg) if ray.is_initialized() else False
+    for gpu in (first, not first):
+        path = trial_paths(cfg, t, trial_digest(cfg, t, spec, gpu))[1]
+        if path.exists():
+            return path
+    return None
 
 
 def cnn_dir(cfg: Config) -> Path:
@@ -181,18 +196,23 @@ def train_loop(config: dict):
     epoch and a checkpoint as the module docstring says, and after the last epoch (rank 0) predict on
     every evaluation set into that checkpoint."""
     torch.set_num_threads(config["threads"])
+    # Kernels with a fixed order of sums, so a resumed training repeats an uninterrupted one on a GPU too
+    # (cuDNN and cuBLAS pick non-deterministic ones otherwise; cuBLAS needs the workspace setting).
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True)
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     spec = TrainSpec(**{**config["spec"], "seed_parts": tuple(config["spec"]["seed_parts"])})
     device = ray.train.torch.get_device() if config["use_gpu"] else torch.device("cpu")
     pretrained = read_weights(config["weights"]) if spec.network == "alexnet_pretrained" else None
-    model = new_model(spec, pretrained)
+    model = new_model(spec, pretrained).to(device)  # before the optimizer: its restored state follows the weights
     opt = new_optimizer(spec, model)
     first, step, history = 0, 0, []
     ckpt = ray.train.get_checkpoint()
     if ckpt:
         with ckpt.as_directory() as d:
-            first, step, history = restore(model, opt, torch.load(Path(d) / "state.pt", weights_only=False))
+            saved = torch.load(Path(d) / "state.pt", map_location="cpu", weights_only=False)
+            first, step, history = restore(model, opt, saved)
     model = ray.train.torch.prepare_model(model) if world > 1 or config["use_gpu"] else model
     stream = TrainStream(make_source(config["train_files"], config["indices"]), spec.image_size, spec.batch_size,
                          spec.seed_parts, spec.augment, config["cache_mb"], rank=rank, world=world)
@@ -202,7 +222,7 @@ def train_loop(config: dict):
     for epoch in epochs:
         if epoch >= first:  # (an already finished run only re-reports its last epoch)
             stream.set_epoch(epoch)
-            metrics, step = train_epoch(spec, model, opt, stream, epoch, step, device)
+            metrics, step = train_epoch(spec, model, opt, stream, epoch, step, device, rank, world)
             history.append({"epoch": epoch, **metrics})
         # Checkpoints every `checkpoint_steps` (at an epoch's end) and at the end: a 100-image set has
         # hundreds of tiny epochs, and an AlexNet checkpoint (weights + momentum) is ~460 MB.
@@ -213,7 +233,7 @@ def train_loop(config: dict):
         with tempfile.TemporaryDirectory() as d:
             checkpoint = None
             if rank == 0:
-                torch.save(state(model, opt, epoch, step, history), Path(d) / "state.pt")
+                torch.save(state(model, opt, epoch, step, history), Path(d) / "state.pt")  # loaded onto the CPU
                 if epoch == spec.epochs - 1:
                     # the bare module: a DDP wrapper would wait for the other ranks' buffer broadcast
                     evaluate_into(unwrap(model), config["eval_files"], spec.image_size, device, Path(d))
@@ -235,7 +255,7 @@ def evaluate_into(model, eval_files: dict, image_size: int, device, folder: Path
 def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -> dict:
     """Fit (or resume) one training with a TorchTrainer; returns its record (without MLflow)."""
     spec = train_spec(cfg, t)
-    digest = trial_digest(cfg, t, spec)
+    digest = trial_digest(cfg, t, spec, gpu)
     pool = dataset_files(cfg, "train")
     indices = subset_indices(sum(shard_sizes(pool)), t.size, cfg.seed, t.subset)
     # absolute paths: Ray Train runs the workers in their own trial directory
@@ -244,7 +264,7 @@ def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -
               "cache_mb": cfg.cnn.cache_mb, "threads": cfg.cnn.cpus_per_worker, "use_gpu": gpu,
               "weights": str(Path(cfg.cnn.pretrained_weights).resolve()) if cfg.cnn.pretrained_weights else "",
               "stop_after": stop_after, "checkpoint_steps": cfg.cnn.checkpoint_steps}
-    name = f"{t.key}-{train_digest(cfg, t, spec)}"
+    name = f"{t.key}-{train_digest(cfg, t, spec, gpu)}"
     # Two per-training helpers a local sweep has no use for, each an extra Python process costing seconds of
     # CPU per training on a small machine: the cloud-preemption watcher and the Prometheus metrics
     # callbacks. Set in the driver (Ray Train propagates the first to its controller); a user's value wins.
@@ -260,7 +280,7 @@ def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -
     result = trainer.fit()
     seconds = time.perf_counter() - t0
     with result.checkpoint.as_directory() as d:
-        saved = torch.load(Path(d) / "state.pt", weights_only=False)
+        saved = torch.load(Path(d) / "state.pt", map_location="cpu", weights_only=False)  # a GPU's, on any driver
         preds = pq.read_table(Path(d) / "predictions.parquet") if (Path(d) / "predictions.parquet").exists() else None
     return {"trial": t, "spec": spec, "digest": digest, "name": name, "history": saved["history"],
             "weights": saved["model"], "predictions": preds, "fit_seconds": seconds,
@@ -322,7 +342,7 @@ def run_sweep(cfg: Config, run=None, progress=print, stop_after: int | None = No
                                                                                "reason": reason})
     records, todo = [], []
     for t in trials:
-        meta_path, _ = trial_paths(cfg, t, trial_digest(cfg, t, train_spec(cfg, t)))
+        meta_path, _ = trial_paths(cfg, t, trial_digest(cfg, t, train_spec(cfg, t), gpu))
         if meta_path.exists():
             records.append(store.read_json(meta_path))
         else:

@@ -29,12 +29,12 @@ NETWORK_NAMES = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "
 def cnn_predictions(cfg: Config) -> tuple[pa.Table | None, dict[str, str]]:
     """The predictions of every CNN the data sweep trained with this config (None if none has), and
     why the others are missing."""
-    from tasks.cnn import plan, train_spec, trial_digest, trial_paths
+    from tasks.cnn import plan, trained_predictions
     trials, not_run = plan(cfg)
     parts, missing = [], dict(not_run)
     for t in trials:
-        path = trial_paths(cfg, t, trial_digest(cfg, t, train_spec(cfg, t)))[1]
-        if path.exists():
+        path = trained_predictions(cfg, t)
+        if path is not None:
             parts.append(pq.read_table(path))
         else:
             missing[t.key] = "not trained yet: run flows/data_sweep.py with this config"

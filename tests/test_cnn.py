@@ -3,6 +3,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
@@ -95,13 +96,13 @@ def test_pretrained_alexnet_fine_tunes_from_the_file_on_ray_train(data_root, tmp
     for k in ("features.0.weight", "classifier.1.weight"):
         moved = (w[k] - imagenet[k]).abs().max().item()
         assert 0 < moved < 0.01, (k, moved)  # fine-tuned from the file (a fresh init is ~0.1 away), and trained
-    digest = tcnn.train_digest(cfg, t, tcnn.train_spec(cfg, t))
+    digest = tcnn.train_digest(cfg, t, tcnn.train_spec(cfg, t), gpu=False)
     moved_file = tmp_path / "elsewhere.pth"
     weights.rename(moved_file)
     same = cfg_for(data_root, *args, f"cnn.pretrained_weights={moved_file}")
-    assert tcnn.train_digest(same, t, tcnn.train_spec(same, t)) == digest  # the same file under another name
+    assert tcnn.train_digest(same, t, tcnn.train_spec(same, t), gpu=False) == digest  # the same file under another name
     torch.save(dict(imagenet, **{"features.0.bias": torch.ones(64)}), moved_file)
-    assert tcnn.train_digest(same, t, tcnn.train_spec(same, t)) != digest  # replaced: a new training
+    assert tcnn.train_digest(same, t, tcnn.train_spec(same, t), gpu=False) != digest  # replaced: a new training
 
 
 def test_config_errors_name_the_key(tmp_path):
@@ -119,7 +120,7 @@ def test_learning_rate_warms_up_then_decays_to_zero_with_the_cosine(tmp_path):
     cfg = cfg_for(tmp_path, "cnn.num_workers=2", "cnn.epochs=3", "cnn.min_steps=0", "cnn.batch_size=64",
                   "cnn.warmup_steps=4", "cnn.lr_schedule=cosine")
     spec = tcnn.train_spec(cfg, tcnn.Trial("lenet", 1000, 0))
-    assert spec.lr_schedule == "cosine" and spec.total_steps == 3 * (16 // 2)  # 16 batches, half per worker
+    assert spec.lr_schedule == "cosine" and spec.total_steps == 3 * 16  # 16 batches, each shared by both workers
     lrs = [lr_at(spec, k) for k in range(spec.total_steps + 1)]
     assert lrs[0] < lrs[10] and max(lrs) <= spec.lr and lrs[-1] == 0.0
     assert all(a >= b for a, b in zip(lrs[spec.warmup_steps:], lrs[spec.warmup_steps + 1:]))
@@ -136,12 +137,45 @@ def test_subsets_are_seeded_and_the_stream_covers_them(data_root):
     assert len(set(a)) == 100 and np.array_equal(subset_indices(1000, 1000, cfg.seed, 0), np.arange(1000))
     src = make_source(dataset_files(cfg, "train"), a)
     for cache_mb in (1024.0, 0.0):  # held decoded, and streamed from the shards
-        s = TrainStream(src, 32, 16, (cfg.seed, "x"), augment=False, cache_mb=cache_mb, shuffle_shards=2)
+        s = TrainStream(src, 32, 16, (cfg.seed, "x"), augment=False, cache_mb=cache_mb, window=40)
         assert s.cached == (cache_mb > 0)
-        ys = [y for _, y in s]
-        assert sum(len(y) for y in ys) == 100 and len(ys) == s.n_batches() == 7
-    halves = [list(TrainStream(src, 32, 16, (cfg.seed, "x"), cache_mb=0, rank=r, world=2)) for r in (0, 1)]
-    assert len(halves[0]) == len(halves[1]) == 3
+        batches = list(s)
+        assert [n for _, _, n in batches] == [16] * 6 + [4] and len(batches) == s.n_batches() == 7
+        assert sum(len(y) for _, y, _ in batches) == 100
+
+
+def _batches(stream):
+    return [(x, y, n) for x, y, n in stream]
+
+
+def test_the_epoch_is_the_same_whatever_the_shards_the_cache_or_the_workers(data_root, tmp_path):
+    """The order, the flips and the batches come from the seed and the subset only: the same pool cut into
+    other Parquet shards, cached or streamed, gives the same batches, and with 2 or 3 workers each takes a
+    share of every one of them (the shares, joined, are the single worker's batch)."""
+    cfg = cfg_for(data_root)
+    files = dataset_files(cfg, "train")
+    pool = pa.concat_tables([pq.read_table(f) for f in files])
+    other = []
+    for k, (a, b) in enumerate([(0, 90), (90, 400), (400, 410), (410, 1000)]):  # not the pool's 4 x 250
+        other.append(tmp_path / f"shard-{k}.parquet")
+        pq.write_table(pool.slice(a, b - a), other[-1])
+    idx = subset_indices(1000, 150, cfg.seed, 0)
+    seeds = (cfg.seed, "layout")
+
+    def stream(fs, cache_mb, rank=0, world=1):
+        return TrainStream(make_source(fs, idx), 24, 32, seeds, True, cache_mb=cache_mb, window=64,
+                           rank=rank, world=world)
+    ref = _batches(stream(files, 1024.0))
+    assert len(ref) == 5 and [n for *_, n in ref] == [32, 32, 32, 32, 22]
+    for fs, cache_mb in ((files, 0.0), (other, 0.0), (other, 1024.0)):
+        got = _batches(stream(fs, cache_mb))
+        assert all(torch.equal(x, u) and torch.equal(y, v) and n == m for (x, y, n), (u, v, m) in zip(got, ref))
+    for world in (2, 3):
+        shares = [_batches(stream(other, 0.0, r, world)) for r in range(world)]
+        assert all(len(s) == len(ref) for s in shares)  # lockstep: a share of every batch
+        for b, (x, y, n) in enumerate(ref):
+            assert torch.equal(torch.cat([s[b][0] for s in shares]), x)
+            assert torch.equal(torch.cat([s[b][1] for s in shares]), y) and {s[b][2] for s in shares} == {n}
 
 
 def test_resumed_training_equals_an_uninterrupted_one(data_root, tmp_path):
@@ -183,6 +217,23 @@ def test_ray_train_resumes_from_its_checkpoint(data_root):
                                      32, 32, spec.seed_parts, True))
     for k, v in plain.state_dict().items():
         assert torch.equal(v, rec["weights"][k]), k
+
+
+def test_two_ray_train_workers_train_the_one_workers_network(data_root):
+    """Two data-parallel workers (DDP over gloo) share every batch: the same steps, schedule and data as
+    one worker, so LeNet (no dropout) ends where a plain single-worker loop does, to float rounding of the
+    split sums. Before, each worker took whole batches: twice the batch, half the steps."""
+    cfg = cfg_for(data_root, "cnn.sizes=[200]", "cnn.lenet_size=32", "cnn.epochs=2", "cnn.min_steps=0",
+                  "cnn.warmup_steps=5", "cnn.batch_size=32", "cnn.num_workers=2", "cnn.cpus_per_worker=1")
+    t = tcnn.Trial("lenet", 200, 0)
+    rec = tcnn.fit_trial(cfg, t, gpu=False)
+    spec = tcnn.train_spec(cfg, t)
+    assert spec.total_steps == 2 * 7 and rec["history"][-1]["images"] < 200  # each worker saw its shares
+    torch.set_num_threads(1)
+    plain, _ = fit(spec, TrainStream(make_source(dataset_files(cfg, "train"), subset_indices(1000, 200, cfg.seed, 0)),
+                                     32, 32, spec.seed_parts, True))
+    for k, v in plain.state_dict().items():
+        assert torch.allclose(v, rec["weights"][k], rtol=1e-4, atol=1e-6), (k, (v - rec["weights"][k]).abs().max())
 
 
 # ------------------------------------------------------------------ the sweep flow
@@ -279,7 +330,7 @@ def test_a_diverging_training_stops_the_sweep_with_its_error(data_root, tmp_path
     assert not [r for r in runs if r.data.tags.get("status") == "finished"]
     cfg = cfg_for(data_root, *args[1 + len(STIMULI):])
     t = tcnn.plan(cfg)[0][0]
-    meta_path, _ = tcnn.trial_paths(cfg, t, tcnn.trial_digest(cfg, t, tcnn.train_spec(cfg, t)))
+    meta_path, _ = tcnn.trial_paths(cfg, t, tcnn.trial_digest(cfg, t, tcnn.train_spec(cfg, t), gpu=False))
     assert not meta_path.exists()
 
 

@@ -26,8 +26,8 @@ def run_flow(flow, argv, capsys):
     # the paper's Table 2 reads Experiment 1's grid at the chosen cell, under the calibrated force
     ("paper", ["grid.sigma=[0,0.2]"], ["grid.chosen_sigma (0.1)", "grid.sigma is [0.0, 0.2]"]),
     ("paper", ["grid.forces=[literal]"], ["grid.forces", "add calibrated"]),
-    # more data-parallel workers than a training set has batches would train on nothing
-    ("data_sweep", ["cnn.num_workers=5", "cnn.sizes=[100]"], ["cnn.num_workers: 5 workers", "at most 4"]),
+    # more data-parallel workers than a batch has images would leave some with nothing
+    ("data_sweep", ["cnn.num_workers=40"], ["cnn.num_workers: 40 workers share each batch of 32", "at most 32"]),
     # a GPU asked for on a cluster without one (the test session's Ray has CPUs only)
     ("data_sweep", ["cnn.device=gpu"], ["cnn.device: 'gpu'", "the Ray cluster has 0"]),
     ("paper", ["cnn.device=gpu"], ["cnn.device: 'gpu'"]),
