@@ -10,6 +10,9 @@ refinement in log scale), by least squares on Table 1's 25 accuracy points, usin
 set geometry (perfect perception, model "ipe_perfect"). Tables 2 and 3 are not used. Every run's draws
 depend on (scene, run, sigma, phi), not on the scale: common random numbers make the loss a smooth
 function of the scale. The phi = 0 column does not depend on the scale and is simulated once.
+Each evaluation is a grid of tasks.grid.run_grid, stored cell by cell: a killed calibration rerun
+with the same config simulates only the cells it had not finished, and grid_sweep reuses the literal
+scale's grid (and the fitted one's, given exactly that physics.force_scale).
 
 Note: Table 1's sigma = 0 row is not 100% at phi = 0 because the paper's IPE simulated *inferred*
 geometry (Bayesian vision); with perfect perception ours is ~100% there. That gap is reported, not tuned.
@@ -33,9 +36,11 @@ sys.path.insert(0, str(ROOT))
 from conf import ConfigError, config_from_argv  # noqa: E402
 from conf.cli import checked, help_if_asked  # noqa: E402
 from tasks import store  # noqa: E402
-from tasks.physics import perfect_scenes, sweep, test_geometry  # noqa: E402
+from tasks.grid import run_grid  # noqa: E402
+from tasks.physics import perfect_scenes, test_geometry  # noqa: E402
 from tasks.preflight import preflight  # noqa: E402
 from tasks.runtime import init_ray  # noqa: E402
+from tasks.stimuli import dataset_fingerprint  # noqa: E402
 from tasks.tables import published_results  # noqa: E402
 from tasks.tracking import flow_run  # noqa: E402
 
@@ -75,20 +80,18 @@ def accuracy_grid(cfg, table, stable: dict) -> np.ndarray:
 
 
 class Objective:
-    """Accuracy grid and loss at a force scale; phi = 0 simulated once, every evaluation remembered."""
+    """Accuracy grid and loss at a force scale, every evaluation remembered. The grids are the perfect
+    IPE's stored grids (run_grid): phi = 0 simulated once for every scale, finished cells reused."""
 
     def __init__(self, cfg, scenes, stable, target):
         self.cfg, self.scenes, self.stable, self.target = cfg, scenes, stable, target
-        self.forced = tuple(p for p in cfg.grid.phi if p > 0)
-        unforced = tuple(p for p in cfg.grid.phi if p == 0)
-        self.base = sweep(cfg, scenes, phis=unforced, force_scale=1.0) if unforced else None
+        self.inputs = dataset_fingerprint(cfg, "test")  # as Experiment 1's perfect IPE: the same cells
         self.seen: dict[float, tuple[float, np.ndarray]] = {}
 
     def __call__(self, scale: float) -> float:
         if scale not in self.seen:
-            import pyarrow as pa
-            parts = [sweep(self.cfg, self.scenes, phis=self.forced, force_scale=scale)] if self.forced else []
-            table = pa.concat_tables(([self.base] if self.base is not None else []) + parts)
+            table = run_grid(self.cfg, self.scenes, model="ipe_perfect", force_scale=scale,
+                             inputs_digest=self.inputs)
             grid = accuracy_grid(self.cfg, table, self.stable)
             self.seen[scale] = (float(np.sum((grid - self.target) ** 2)), grid)
             print(f"  force_scale {scale:9.3f}: loss {self.seen[scale][0]:9.1f}", flush=True)

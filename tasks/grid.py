@@ -43,8 +43,8 @@ def run_grid(cfg: Config, scenes: list, *, model: str, force_scale: float, input
 
     A phi = 0 cell applies no force, and its draws are seeded by phi, not by the Newtons, so it is the
     same for every force scale: it lives in the force-free grid's folder (force scale 0), is simulated
-    once for the literal and the calibrated readings (and for every scale flows/calibrate.py tries), and
-    its rows are given this grid's force_scale when read."""
+    once for the literal and the calibrated readings and for every scale flows/calibrate.py tries (its
+    evaluations are these grids too), and its rows are given this grid's force_scale when read."""
     cells = cells or [(float(s), float(p)) for s in cfg.grid.sigma for p in cfg.grid.phi]
 
     def scale_of(cell):  # the unforced cells belong to the force-free grid

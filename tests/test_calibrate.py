@@ -57,6 +57,14 @@ def test_a_tiny_fit_writes_logs_and_reports_both_grids(tmp_path, ray_session, ca
     artifacts = {a.path for a in client.list_artifacts(parent[0].info.run_id)}
     assert {"force_scale.json", "force_scale.md"} <= artifacts
 
+    # every evaluation is stored cell by cell: the same calibration again (as after a kill) simulates
+    # nothing and fits the same scale from the same grids
+    cells = {p: p.stat().st_mtime_ns for p in (tmp_path / "predictions" / "grid").rglob("cell-*.parquet")}
+    assert len(cells) == 5 + 20 * len(ev)  # the shared phi = 0 column, and 20 forced cells per scale
+    assert calibrate.main([f"data_root={tmp_path}", *TINY, "--lo=100", "--hi=1000", "--coarse=3", "--refine=1"]) == 0
+    again = json.loads((tmp_path / "calibration" / "force_scale.json").read_text())
+    assert {p: p.stat().st_mtime_ns for p in cells} == cells and again == res
+
 
 def test_bad_options_and_a_grid_other_than_table_1s_stop_before_any_work(tmp_path):
     py = sys.executable
