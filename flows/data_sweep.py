@@ -11,8 +11,9 @@ Usage:
 Makes the stimuli it needs (train, test, boundary, transfer sets) if missing. A killed sweep rerun with
 the same config resumes: finished trainings are reused, unfinished ones restart from their last checkpoint
 (one every cnn.checkpoint_steps SGD steps, at an epoch's end, and after the last epoch). Writes
-DATA_ROOT/cnn/reports/ (predictions.parquet, table2_cnn.*, table3_cnn.*, figure3.png, summary.json); the
-MLflow parent run has one child per training (and per network not run, with why).
+DATA_ROOT/reports/data_sweep/<config digest>/ (predictions.parquet, table2_cnn.*, table3_cnn.*,
+figure3.png, summary.json); the MLflow parent run has one child per training (and per network not run,
+with why).
 
 Training, as the paper states: SGD, lr 0.01 (LeNet, fine-tuning) and 0.2 (AlexNet from scratch). Our choices,
 all in cnn.* and logged as params: momentum 0.9, weight decay 5e-4, cross-entropy on two outputs; a

@@ -411,9 +411,10 @@ def summarize(records: list[dict]) -> dict:
 
 def write_reports(cfg: Config, sweep: dict, published: dict) -> dict[str, Path]:
     """All predictions in one Parquet file, Tables 2 and 3 (CSV + Markdown) beside the paper's numbers,
-    Figure 3 (PNG) and a JSON summary, under DATA_ROOT/cnn/reports/. Returns the paths."""
+    Figure 3 (PNG) and a JSON summary, under DATA_ROOT/reports/data_sweep/<config digest>/, as every
+    flow's reports: two configs' sweeps never write into one folder. Returns the paths."""
     from cnn import report
-    out = cnn_dir(cfg) / "reports"
+    out = Path(cfg.data_root).resolve() / "reports" / "data_sweep" / cfg.digest()
     recs = sweep["records"]
     paths = {}
     parts = [pq.read_table(trial_paths(cfg, Trial(r["network"], r["train_size"], r["subset"]), r["digest"])[1])
