@@ -61,7 +61,9 @@ def main(argv=None):
     try:
         if command == "export":
             from tasks.human_export import export_responses
-            s = export_responses(rs, design, responses_path(cfg), cfg.human.responses_per_group)
+            from tasks.responses import tower_digests
+            s = export_responses(rs, design, responses_path(cfg), cfg.human.responses_per_group,
+                                 tower_digests(cfg, cfg.human.datasets))
             print(f"{s['n_valid']} valid of {s['n_sessions']} sessions ({s['n_excluded']} excluded: "
                   f"{s['excluded_by_kind'] or 'none'}); {s['n_scenes_judged']} of {s['n_scenes']} scenes judged; "
                   f"{s['groups_complete']} of {s['n_groups']} groups complete")

@@ -17,16 +17,13 @@ from tasks import store
 from tasks.human_design import Design
 from tasks.human_protocol import count_responses, exclusion_reason
 from tasks.human_store import ResponseStore
-from tasks.responses import HEADER
+from tasks.responses import HEADER, summary_path
 
 
-def summary_path(responses: Path) -> Path:
-    responses = Path(responses)
-    return responses.with_name(responses.stem + ".summary.json")
-
-
-def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted: int) -> dict:
-    """Write the response CSV and its summary; returns the summary."""
+def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted: int,
+                     towers: dict[str, str] | None = None) -> dict:
+    """Write the response CSV and its summary; returns the summary. `towers`: the digests of the sets
+    shown (tasks.responses.tower_digests), which the analyses check the file against."""
     sessions = rs.sessions()
     # Recomputed from the answers themselves (not the flag stored at finish): the answers are the record.
     judged = [(s["order"], s["answers"], exclusion_reason(s["order"], s["answers"], design.catch_stable))
@@ -43,7 +40,7 @@ def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted:
     excluded = [{"session": s["session"], "group": s["group"], "reason": reason}
                 for s, (_, _, reason) in zip(sessions, judged) if reason is not None]
     summary = {
-        "responses_file": str(responses), "design": design.digest,
+        "responses_file": str(responses), "design": design.digest, "towers": towers or {},
         "n_sessions": len(sessions), "n_valid": len(sessions) - len(excluded), "n_excluded": len(excluded),
         "excluded_by_kind": dict(Counter(e["reason"].split(":")[0] for e in excluded)),
         "excluded": excluded,

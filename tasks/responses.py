@@ -7,11 +7,34 @@ listed twice, a count that is not a whole number, or n_fall outside 0..n_respons
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
+import json
 from pathlib import Path
 
 from conf import Config, ConfigError
 
 HEADER = ("scene_id", "n_responses", "n_fall")
+
+
+def summary_path(responses: Path) -> Path:
+    """The export's summary beside the response file (sessions, exclusions, the towers judged)."""
+    responses = Path(responses)
+    return responses.with_name(responses.stem + ".summary.json")
+
+
+def tower_digests(cfg: Config, names) -> dict[str, str]:
+    """What the towers of each named set depend on: the seed, the world and the set's recipe. Not how they
+    are rendered (a model may see them at another size), nor the set's size (scenes are seeded by index)."""
+    from tasks.stimuli import dataset_specs
+    specs = dataset_specs(cfg)
+    out = {}
+    for n in names:
+        if n in specs:
+            spec = {k: v for k, v in dataclasses.asdict(specs[n]).items() if k != "n_scenes"}
+            recipe = {"seed": cfg.seed, "world": dataclasses.asdict(cfg.world), "spec": spec}
+            out[n] = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+    return out
 
 
 def responses_path(cfg: Config) -> Path:
@@ -74,3 +97,24 @@ def check_responses(cfg: Config) -> None:
             raise ConfigError(f"human.responses: none of the {len(human)} judged scene ids in {path} (e.g. "
                               f"{next(iter(human))!r}) is a scene of this config's test sets "
                               f"(e.g. {scene_id('test', 0)!r})")
+        _check_same_towers(cfg, path)
+
+
+def _check_same_towers(cfg: Config, path: Path) -> None:
+    """An exported file's summary names the towers its participants judged (tower_digests). Scene ids are
+    '<set>-<index>' under any seed, so judgments made under another seed or world would otherwise be set
+    beside our models' predictions for other towers. A file without that summary (written by hand, or by
+    an earlier export) is taken as it is."""
+    summary = summary_path(path)
+    if not summary.exists():
+        return
+    try:
+        saw = json.loads(summary.read_text()).get("towers") or {}
+    except (OSError, ValueError, AttributeError):
+        raise ConfigError(f"human.responses: {summary} beside it is not the export's JSON summary") from None
+    ours = tower_digests(cfg, saw)
+    for name, digest in saw.items():
+        if name in ours and ours[name] != digest:
+            raise ConfigError(f"human.responses: {path} holds judgments of other towers of {name!r}: its "
+                              f"summary names towers {digest}, this config makes {ours[name]} (the seed or "
+                              f"the world settings differ from the experiment's)")

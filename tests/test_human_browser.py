@@ -16,6 +16,7 @@ from conf import config_from_argv
 from tasks.human_design import build_design, db_path
 from tasks.responses import responses_path
 from tasks.human_export import summary_path
+from tasks.responses import tower_digests
 from tasks.responses import read_responses
 from tasks.human_store import ResponseStore
 from tasks.stimuli import ensure_datasets, read_dataset
@@ -155,6 +156,7 @@ def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
         assert (n, k) == (1, int(right[sid] == "fall")), sid
     summary = json.loads(summary_path(responses_path(cfg)).read_text())
     assert summary["n_valid"] >= 1
+    assert summary["towers"] == tower_digests(cfg, cfg.human.datasets) != {}  # what the analyses check
 
 
 def test_the_server_refuses_what_it_must(served):

@@ -50,3 +50,24 @@ def test_the_analysis_flows_check_the_file_before_any_work(tmp_path, capsys, flo
     err = capsys.readouterr().err
     assert f"error: human.responses: {bad} line 2: need 0 <= n_fall <= n_responses" in err
     assert not root.exists()
+
+
+def test_an_export_of_other_images_is_refused(tmp_path):
+    """The export's summary names the towers shown; the same scene ids under another seed are other
+    towers, so such a file stops the analysis at its command line; another rendering of the same towers
+    is fine. Without a summary the file is taken as it is."""
+    import json
+
+    from conf import ConfigError
+    from tasks.responses import check_responses, tower_digests, summary_path
+    p = write(tmp_path, "scene_id,n_responses,n_fall\ntest-000000,4,1\n")
+    cfg = config_from_argv([f"data_root={tmp_path}", f"human.responses={p}"])
+    check_responses(cfg)  # no summary: a file made by hand
+    shown = config_from_argv([f"data_root={tmp_path}", f"human.responses={p}", "seed=7"])
+    assert tower_digests(shown, ["test"]) != tower_digests(cfg, ["test"])
+    summary_path(p).write_text(json.dumps({"design": "x", "towers": tower_digests(shown, ["test"])}))
+    check_responses(shown)
+    check_responses(config_from_argv([f"data_root={tmp_path}", f"human.responses={p}", "seed=7",
+                                      "render.image_size=64", "stimuli.chunk_size=10"]))
+    with pytest.raises(ConfigError, match="human.responses: .* holds judgments of other towers of 'test'"):
+        check_responses(cfg)
