@@ -10,6 +10,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import re
 import typing
 from dataclasses import dataclass, field
@@ -221,10 +222,26 @@ class Config:
         return dataclasses.asdict(self)
 
     def digest(self, *sections: str) -> str:
-        """Short stable digest of the named sections (all when none): names what an output depends on."""
+        """Short stable digest of the named sections; with none, the config digest: every setting but
+        EXECUTION_KEYS. It names the report folders and finds "the previous run of the same config"."""
         d = self.to_dict()
-        part = {k: d[k] for k in sections} if sections else d
+        if sections:
+            part = {k: d[k] for k in sections}
+        else:
+            part = {k: v for k, v in d.items() if k not in EXECUTION_KEYS}
+            for key in EXECUTION_KEYS:
+                section, _, leaf = key.partition(".")
+                if leaf:
+                    part[section] = {k: v for k, v in part[section].items() if k != leaf}
         return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:12]
+
+
+# Where and how a run executes, not what it computes: left out of the config digest, so a scheduled run,
+# a run on a cluster or under another data root is compared with the same science run anywhere (a
+# rerun whose results then differ is flagged). Each stage's files keep their own keys (tasks/).
+EXECUTION_KEYS = ("profile", "data_root", "ray", "tracking", "stimuli.chunk_size", "physics.scenes_per_task",
+                  "vision.scenes_per_task", "cnn.cache_mb", "cnn.checkpoint_steps", "cnn.keep_checkpoints",
+                  "human.host", "human.port", "human.admin_token", "human.db", "human.responses")
 
 
 # ---------------------------------------------------------------- loading and checking
@@ -379,10 +396,13 @@ def load_config(profile: str = "laptop", overrides: dict | list[str] | None = No
 
 
 def config_from_argv(argv: list[str]) -> Config:
-    """Reads `profile=` first (it picks the defaults), then applies every other override."""
+    """Reads `profile=` first (it picks the defaults), then applies every other override. data_root is made
+    absolute here, against the caller's folder: Ray workers, on a cluster too, start in folders of their
+    own, and would otherwise write a relative data root somewhere else."""
     tree = parse_overrides(argv)
     profile = tree.pop("profile", "laptop")
-    return load_config(str(profile), tree)
+    cfg = load_config(str(profile), tree)
+    return dataclasses.replace(cfg, data_root=os.path.abspath(os.path.expanduser(cfg.data_root)))
 
 
 def help_text(profile: str = "laptop") -> str:

@@ -1,7 +1,11 @@
-# Kubernetes: a weekly Experiment 1 rerun with KubeRay's RayCronJob (KubeRay >= 1.6, alpha).
+# Kubernetes: a weekly Experiment 1 rerun with KubeRay's RayCronJob (alpha: KubeRay >= 1.8 as written;
+# 1.6 and 1.7 take the RayJob fields directly under jobTemplate, without its `spec:` level). The
+# operator must run with the feature gate on: --feature-gates=RayCronJob=true.
 #   kubectl apply -f schedule/raycronjob.yaml
 # The image must contain this repository installed (pip install -e .) at /app; /shared must be a
-# volume every pod mounts (data root, reused across runs: finished stages are not recomputed).
+# volume every pod mounts (data root, reused across runs: finished stages are not recomputed). Images
+# rarely hold .git: set PHYSCENE_GIT_COMMIT (and PHYSCENE_GIT_DIRTY) in the image, e.g. from a build
+# argument, so that each run's MLflow tags name the code that ran.
 apiVersion: ray.io/v1
 kind: RayCronJob
 metadata:
@@ -9,38 +13,39 @@ metadata:
 spec:
   schedule: "0 3 * * 1"
   jobTemplate:
-    entrypoint: >-
-      python /app/flows/grid_sweep.py profile=paper ray.address=auto data_root=/shared/physcene
-      tracking.uri=http://mlflow.mlflow.svc:5000 tracking.scheduled=true
-    shutdownAfterJobFinishes: true
-    ttlSecondsAfterFinished: 3600
-    rayClusterSpec:
-      rayVersion: "2.60.0"
-      headGroupSpec:
-        rayStartParams: {}
-        template:
-          spec:
-            containers:
-              - name: ray-head
-                image: registry.example.org/physcene:latest
-                resources: {limits: {cpu: "2", memory: 8Gi}}
-                volumeMounts: [{name: shared, mountPath: /shared}]
-            volumes:
-              - name: shared
-                persistentVolumeClaim: {claimName: physcene-shared}
-      workerGroupSpecs:
-        - groupName: cpu
-          replicas: 8
-          minReplicas: 1
-          maxReplicas: 16
+    spec:
+      entrypoint: >-
+        python /app/flows/grid_sweep.py profile=paper ray.address=auto data_root=/shared/physcene
+        tracking.uri=http://mlflow.mlflow.svc:5000 tracking.scheduled=true
+      shutdownAfterJobFinishes: true
+      ttlSecondsAfterFinished: 3600
+      rayClusterSpec:
+        rayVersion: "2.60.0"
+        headGroupSpec:
           rayStartParams: {}
           template:
             spec:
               containers:
-                - name: ray-worker
+                - name: ray-head
                   image: registry.example.org/physcene:latest
-                  resources: {limits: {cpu: "8", memory: 16Gi}}
+                  resources: {limits: {cpu: "2", memory: 8Gi}}
                   volumeMounts: [{name: shared, mountPath: /shared}]
               volumes:
                 - name: shared
                   persistentVolumeClaim: {claimName: physcene-shared}
+        workerGroupSpecs:
+          - groupName: cpu
+            replicas: 8
+            minReplicas: 1
+            maxReplicas: 16
+            rayStartParams: {}
+            template:
+              spec:
+                containers:
+                  - name: ray-worker
+                    image: registry.example.org/physcene:latest
+                    resources: {limits: {cpu: "8", memory: 16Gi}}
+                    volumeMounts: [{name: shared, mountPath: /shared}]
+                volumes:
+                  - name: shared
+                    persistentVolumeClaim: {claimName: physcene-shared}

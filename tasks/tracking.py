@@ -5,8 +5,11 @@ parent run exist before any fan-out; children point at the parent with the `mlfl
 """
 from __future__ import annotations
 
+import hashlib
 import os
+import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -20,30 +23,52 @@ MAX_PARAM = 6000  # MLflow's limit on a param value's length
 
 
 def tracking_uri(cfg: Config) -> str:
-    if cfg.tracking.uri:
-        return cfg.tracking.uri
-    if os.environ.get("MLFLOW_TRACKING_URI"):
-        return os.environ["MLFLOW_TRACKING_URI"]
-    return f"sqlite:///{(Path(cfg.data_root) / 'mlflow.db').resolve()}"
+    """The store: tracking.uri, else MLFLOW_TRACKING_URI, else SQLite under the data root. A relative
+    SQLite path is made absolute, so the printed UI command works from any folder."""
+    uri = cfg.tracking.uri or os.environ.get("MLFLOW_TRACKING_URI", "")
+    if not uri:
+        return f"sqlite:///{(Path(cfg.data_root) / 'mlflow.db').resolve()}"
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        return f"sqlite:///{Path(uri[len('sqlite:///'):]).resolve()}"
+    return uri
 
 
 def ui_command(cfg: Config) -> str:
+    """The command that opens the MLflow UI on this store: a browser on a server's URL, else `mlflow ui`."""
     uri = tracking_uri(cfg)
     if uri.startswith(("http://", "https://")):
-        return f"open {uri}"
+        return f"python -m webbrowser {uri}"
     return f"mlflow ui --backend-store-uri {uri}"
 
 
 def code_version() -> dict:
-    """The git commit of the code that ran, and whether the tree had uncommitted changes."""
+    """The git commit of the code that ran, and whether the tree had uncommitted changes (a new file not
+    yet added counts: it ran too). PHYSCENE_GIT_COMMIT and PHYSCENE_GIT_DIRTY, when set, win: `ray job
+    submit` uploads the checkout without .git (schedule/ray_job_submit.sh sets them), as may an image."""
+    if os.environ.get("PHYSCENE_GIT_COMMIT"):
+        return {"git_commit": os.environ["PHYSCENE_GIT_COMMIT"],
+                "git_dirty": os.environ.get("PHYSCENE_GIT_DIRTY", "unknown")}
+
     def git(*args):
         try:
             return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return ""
     commit = git("rev-parse", "HEAD")
-    dirty = bool(git("status", "--porcelain", "--untracked-files=no")) if commit else False
-    return {"git_commit": commit or "unknown", "git_dirty": str(dirty).lower()}
+    if not commit:
+        return {"git_commit": "unknown", "git_dirty": "unknown"}
+    return {"git_commit": commit, "git_dirty": str(bool(git("status", "--porcelain"))).lower()}
+
+
+def responses_digest(cfg: Config) -> str:
+    """The human-response file's content digest ('none' without one): an input of every human figure."""
+    from tasks.responses import responses_path
+    path = responses_path(cfg)
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
+
+
+class Terminated(SystemExit):
+    """SIGTERM (ray job stop, systemd, a pod's eviction) while a flow ran: its run ends KILLED."""
 
 
 def flatten(d: dict, prefix: str = "") -> dict:
@@ -82,16 +107,25 @@ class FlowRun:
         else:
             self.experiment_id = exp.experiment_id
         self.tags = {"flow": flow, "profile": cfg.profile, "config_digest": cfg.digest(),
+                     "human_responses_digest": responses_digest(cfg),
                      "trigger": "scheduled" if cfg.tracking.scheduled else "manual", **code_version(), **(tags or {})}
         run = self.client.create_run(self.experiment_id, run_name=f"{flow}-{cfg.profile}", tags=self.tags)
         self.run_id = run.info.run_id
         self.client.log_batch(self.run_id, params=_params(cfg.to_dict()))
 
     def __enter__(self):
+        self._sigterm = None
+        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
+            def stop(signum, frame):
+                raise Terminated(128 + signum)
+            self._sigterm = signal.signal(signal.SIGTERM, stop)
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        self.client.set_terminated(self.run_id, "FAILED" if exc_type else "FINISHED")
+        if self._sigterm is not None:
+            signal.signal(signal.SIGTERM, self._sigterm)
+        killed = exc_type is not None and issubclass(exc_type, (Terminated, KeyboardInterrupt))
+        self.client.set_terminated(self.run_id, "KILLED" if killed else "FAILED" if exc_type else "FINISHED")
         return False
 
     def log_metrics(self, metrics: dict, step: int = 0):
@@ -122,11 +156,13 @@ class FlowRun:
         self.client.set_terminated(cid, "FINISHED")
         return cid
 
-    def previous_run(self, same: str = "config_digest"):
-        """The latest finished parent run of this flow with the same tag value (for rerun comparison)."""
+    def previous_run(self, same=("config_digest", "human_responses_digest")):
+        """The latest finished parent run of this flow with the same values of the tags `same`: the same
+        science config and human-response file (for rerun comparison)."""
+        match = " and ".join(f"tags.{t} = '{self.tags[t]}'" for t in same)
         runs = self.client.search_runs(
             [self.experiment_id],
-            filter_string=f"tags.flow = '{self.flow}' and tags.{same} = '{self.tags[same]}' and "
+            filter_string=f"tags.flow = '{self.flow}' and {match} and "
                           f"attributes.status = 'FINISHED' and attributes.run_id != '{self.run_id}'",
             order_by=["attributes.start_time DESC"], max_results=5)
         runs = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]

@@ -83,3 +83,19 @@ def test_flow_cli_help_and_errors_before_any_work(tmp_path):
                          cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode == 2 and "stimuli.n_train" in bad.stderr
     assert not (tmp_path / "stimuli").exists()  # failed before any work
+
+
+def test_the_config_digest_leaves_out_where_and_how_a_run_executes(tmp_path, monkeypatch):
+    base = config_from_argv([f"data_root={tmp_path}"])
+    for arg in ("data_root=/elsewhere", "ray.address=auto", "tracking.scheduled=true", "tracking.uri=http://m:5000",
+                "physics.scenes_per_task=3", "stimuli.chunk_size=7", "human.port=9000", "profile=laptop"):
+        assert config_from_argv([f"data_root={tmp_path}", arg]).digest() == base.digest(), arg
+    for arg in ("seed=1", "physics.n_runs=3", "grid.sigma=[0,0.1]", "vision.steps=3000", "cnn.batch_size=16"):
+        assert config_from_argv([f"data_root={tmp_path}", arg]).digest() != base.digest(), arg
+    assert base.digest("physics") != base.digest("grid")  # named sections: just those
+
+
+def test_a_relative_data_root_is_made_absolute_where_the_flow_starts(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert config_from_argv(["data_root=runs/a"]).data_root == str(tmp_path / "runs" / "a")
+    assert config_from_argv([]).data_root == str(tmp_path / "data")

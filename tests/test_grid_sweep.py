@@ -111,10 +111,13 @@ def test_same_config_again_reuses_every_stage(first_run, capsys):
     files = [p for m in ("ipe", "ipe_perfect") for s in (0.0, 1.0, 350.0) for p in cells_of(root, cfg, m, s).iterdir()]
     before = {p: p.stat().st_mtime_ns for p in files}
     _, previous = latest_parent(cfg)
-    again = grid_sweep.main([f"data_root={root}", *TINY])
+    # as a scheduled run with other task sizes: where and how it runs is not what it computes
+    again = grid_sweep.main([f"data_root={root}", *TINY, "tracking.scheduled=true", "physics.scenes_per_task=5"])
     assert {p: p.stat().st_mtime_ns for p in files} == before  # read from disk: a simulated cell is rewritten
     assert again["results_digest"] == out["results_digest"]
     _, last = latest_parent(cfg)
+    assert last.data.tags["trigger"] == "scheduled"
+    assert last.data.tags["config_digest"] == previous.data.tags["config_digest"]
     assert last.data.tags["previous_run"] == previous.info.run_id  # compared with the run before it
     assert last.data.tags["results_changed"] == "false"
     assert "NOTE: results differ" not in capsys.readouterr().out

@@ -33,7 +33,9 @@ def test_schedule_pieces_run_the_grid_sweep_tagged_as_scheduled():
     job = yaml.safe_load((sched / "raycronjob.yaml").read_text())
     assert job["apiVersion"] == "ray.io/v1" and job["kind"] == "RayCronJob"
     assert len(job["spec"]["schedule"].split()) == 5
-    entry = job["spec"]["jobTemplate"]["entrypoint"]
+    spec = job["spec"]["jobTemplate"]["spec"]  # KubeRay >= 1.8: the RayJob spec one level down
+    assert {"entrypoint", "rayClusterSpec"} <= set(spec) and set(job["spec"]["jobTemplate"]) <= {"metadata", "spec"}
+    entry = spec["entrypoint"]
     assert "flows/grid_sweep.py" in entry and "ray.address=auto" in entry and "tracking.scheduled=true" in entry
     # every key=value those entry points pass is a real config key
     from conf import config_from_argv

@@ -60,5 +60,9 @@ def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
     parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     assert parents[0].data.params["profile"] == "paper" and parents[0].data.params["stimuli.n_test"] == "6"
+    # the job ran from an upload without .git: the script carried the checkout's commit to the run's tags
+    head_commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    assert parents[0].data.tags["git_commit"] == head_commit
+    assert parents[0].data.tags["git_dirty"] in ("true", "false")
     report = next((data / "reports" / "grid_sweep").iterdir())
     assert pq.read_table(report / "predictions.parquet").num_rows == 2 * 2 * 4 * 6
