@@ -198,8 +198,10 @@ def train_loop(config: dict):
     torch.set_num_threads(config["threads"])
     # Kernels with a fixed order of sums, so a resumed training repeats an uninterrupted one on a GPU too
     # (cuDNN and cuBLAS pick non-deterministic ones otherwise; cuBLAS needs the workspace setting).
+    # warn_only: an op with no deterministic CUDA kernel (torch's list names NLLLoss) warns, naming
+    # itself, instead of stopping the training; no GPU was at hand to check that none of ours is one.
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    torch.use_deterministic_algorithms(True)
+    torch.use_deterministic_algorithms(True, warn_only=True)
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     spec = TrainSpec(**{**config["spec"], "seed_parts": tuple(config["spec"]["seed_parts"])})
