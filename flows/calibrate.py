@@ -40,7 +40,7 @@ from tasks.grid import run_grid  # noqa: E402
 from tasks.physics import perfect_scenes, test_geometry  # noqa: E402
 from tasks.preflight import preflight  # noqa: E402
 from tasks.runtime import init_ray  # noqa: E402
-from tasks.stimuli import dataset_fingerprint  # noqa: E402
+from tasks.stimuli import geometry_fingerprint  # noqa: E402
 from tasks.tables import published_results  # noqa: E402
 from tasks.tracking import flow_run  # noqa: E402
 
@@ -85,7 +85,7 @@ class Objective:
 
     def __init__(self, cfg, scenes, stable, target):
         self.cfg, self.scenes, self.stable, self.target = cfg, scenes, stable, target
-        self.inputs = dataset_fingerprint(cfg, "test")  # as Experiment 1's perfect IPE: the same cells
+        self.inputs = geometry_fingerprint(cfg, "test")  # as Experiment 1's perfect IPE: the same cells
         self.seen: dict[float, tuple[float, np.ndarray]] = {}
 
     def __call__(self, scale: float) -> float:

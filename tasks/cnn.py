@@ -38,7 +38,7 @@ from cnn.report import one_answer
 from cnn.train import TrainSpec, epochs_for, new_model, new_optimizer, restore, state, train_epoch, unwrap
 from conf import Config, ConfigError
 from tasks import store
-from tasks.stimuli import dataset_files, dataset_fingerprint
+from tasks.stimuli import dataset_files, pixels_fingerprint
 
 # Bumped whenever a change can alter trained weights or predictions, so stored trainings are not reused
 # across it (1: world size, threads, device and the weights file's content joined the training's digest;
@@ -145,7 +145,7 @@ def train_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
     the evaluation sets changed meanwhile, and never on another kind of device."""
     c = cfg.cnn
     recipe = {"spec": spec.as_params(), "trial": [t.network, t.size, t.subset],
-              "pool": dataset_fingerprint(cfg, "train"), "cache_mb": c.cache_mb, "revision": CNN_REVISION,
+              "pool": pixels_fingerprint(cfg, "train"), "cache_mb": c.cache_mb, "revision": CNN_REVISION,
               "workers": [c.num_workers, c.cpus_per_worker, "gpu" if gpu else "cpu"],
               "weights": file_digest(c.pretrained_weights) if t.network == "alexnet_pretrained" else ""}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
@@ -169,7 +169,7 @@ def file_digest(path: str) -> str:
 
 def trial_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
     """What a training's record depends on: its weights and the evaluation sets."""
-    recipe = {"train": train_digest(cfg, t, spec, gpu), "eval": {n: dataset_fingerprint(cfg, n) for n in EVAL_SETS}}
+    recipe = {"train": train_digest(cfg, t, spec, gpu), "eval": {n: pixels_fingerprint(cfg, n) for n in EVAL_SETS}}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
 
 

@@ -19,7 +19,7 @@ from tasks import store
 from tasks.grid import cell_accuracy, human_correlation, run_grid
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
 from tasks.responses import human_fall_proportions
-from tasks.stimuli import dataset_fingerprint, ensure_datasets, read_dataset
+from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
 from tasks.tables import grid_markdown, heatmap_png, published_table1, rows_csv
 from tasks.tracking import FlowRun
 
@@ -35,7 +35,7 @@ def force_scales(cfg: Config) -> dict[str, float]:
 def perceptions(cfg: Config, geometry: pa.Table, progress: bool) -> tuple[dict, dict]:
     """(model -> (scenes [(scene_id, towers)], digest of what the towers came from), how well the vision
     recovered the true towers: tasks.vision.vision_accuracy, empty without the full IPE)."""
-    data = dataset_fingerprint(cfg, DATASET)
+    data = geometry_fingerprint(cfg, DATASET)
     out, vision = {"ipe_perfect": (perfect_scenes(geometry), data)}, {}
     if "ipe" in cfg.grid.models:
         from tasks.vision import inferred_scenes, vision_accuracy

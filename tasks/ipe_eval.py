@@ -13,7 +13,7 @@ import pyarrow as pa
 from conf import Config
 from tasks.grid import run_grid
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
-from tasks.stimuli import dataset_fingerprint, ensure_datasets, read_dataset
+from tasks.stimuli import ensure_datasets, geometry_fingerprint, read_dataset
 
 
 def ipe_predictions(cfg: Config, name: str, model: str = "ipe", progress: bool = True) -> pa.Table:
@@ -23,7 +23,7 @@ def ipe_predictions(cfg: Config, name: str, model: str = "ipe", progress: bool =
         from tasks.vision import inferred_scenes
         scenes, digest, _, _ = inferred_scenes(cfg, name)
     else:
-        scenes, digest = perfect_scenes(read_dataset(cfg, name, GEOMETRY_COLUMNS)), dataset_fingerprint(cfg, name)
+        scenes, digest = perfect_scenes(read_dataset(cfg, name, GEOMETRY_COLUMNS)), geometry_fingerprint(cfg, name)
     cell = (float(cfg.grid.chosen_sigma), float(cfg.grid.chosen_phi))
     pred = run_grid(cfg, scenes, model=model, force_scale=cfg.physics.force_scale, inputs_digest=digest,
                     cells=[cell], progress=progress)

@@ -7,7 +7,6 @@ listed twice, a count that is not a whole number, or n_fall outside 0..n_respons
 from __future__ import annotations
 
 import csv
-import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -26,15 +25,10 @@ def summary_path(responses: Path) -> Path:
 def tower_digests(cfg: Config, names) -> dict[str, str]:
     """What the towers of each named set depend on: the seed, the world and the set's recipe. Not how they
     are rendered (a model may see them at another size), nor the set's size (scenes are seeded by index)."""
-    from tasks.stimuli import dataset_specs
+    from tasks.stimuli import dataset_specs, towers_recipe
     specs = dataset_specs(cfg)
-    out = {}
-    for n in names:
-        if n in specs:
-            spec = {k: v for k, v in dataclasses.asdict(specs[n]).items() if k != "n_scenes"}
-            recipe = {"seed": cfg.seed, "world": dataclasses.asdict(cfg.world), "spec": spec}
-            out[n] = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
-    return out
+    return {n: hashlib.sha256(json.dumps(towers_recipe(cfg, specs[n]), sort_keys=True).encode()).hexdigest()[:16]
+            for n in names if n in specs}
 
 
 def responses_path(cfg: Config) -> Path:

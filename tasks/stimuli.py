@@ -54,12 +54,21 @@ def dataset_dir(cfg: Config, name: str) -> Path:
     return Path(cfg.data_root) / "stimuli" / name
 
 
+def towers_recipe(cfg: Config, spec: DatasetSpec) -> dict:
+    """What a scene's tower and ground truth depend on (not how it is rendered: the camera has its own
+    random stream); the number of scenes is left out, so a set can grow."""
+    return {"schema": SCHEMA_VERSION, "seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
+            "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
+
+
+def pixels_recipe(cfg: Config, spec: DatasetSpec) -> dict:
+    """What the pixels of a scene depend on: its tower and the rendering."""
+    return {**towers_recipe(cfg, spec), "renderer": RENDERER_VERSION, "render": dataclasses.asdict(cfg.render)}
+
+
 def dataset_digest(cfg: Config, spec: DatasetSpec) -> str:
-    """What the pixels of a scene depend on; the number of scenes is left out, so a set can grow."""
-    recipe = {"schema": SCHEMA_VERSION, "renderer": RENDERER_VERSION, "seed": cfg.seed,
-              "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render),
-              "chunk_size": cfg.stimuli.chunk_size,
-              "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
+    """A dataset folder's identity: its pixels' recipe and its shard layout (stimuli.chunk_size)."""
+    recipe = {**pixels_recipe(cfg, spec), "chunk_size": cfg.stimuli.chunk_size}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -214,6 +223,22 @@ def read_dataset(cfg: Config, name: str, columns=None) -> pa.Table:
 
 
 def dataset_fingerprint(cfg: Config, name: str) -> str:
-    """Digest of a dataset's recipe and size: what MLflow records about an input."""
+    """Digest of a dataset's recipe, shard layout and size: what MLflow records about an input."""
     spec = dataset_specs(cfg)[name]
     return f"{dataset_digest(cfg, spec)}-{spec.n_scenes}"
+
+
+def _fingerprint(recipe: dict, n_scenes: int) -> str:
+    return f"{hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]}-{n_scenes}"
+
+
+def pixels_fingerprint(cfg: Config, name: str) -> str:
+    """A set's images and size, whatever its shards: what a CNN's training and evaluation read."""
+    spec = dataset_specs(cfg)[name]
+    return _fingerprint(pixels_recipe(cfg, spec), spec.n_scenes)
+
+
+def geometry_fingerprint(cfg: Config, name: str) -> str:
+    """A set's towers and size, however rendered and sharded: the perfect-perception IPE's input."""
+    spec = dataset_specs(cfg)[name]
+    return _fingerprint(towers_recipe(cfg, spec), spec.n_scenes)

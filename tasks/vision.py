@@ -15,6 +15,9 @@ it runs in (tested).
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +152,17 @@ def vision_dir(cfg: Config, name: str) -> Path:
             / f"{dataset_fingerprint(cfg, name)}-{digest}-r{VISION_REVISION}-s{cfg.seed}")
 
 
+def posterior_digest(cfg: Config, name: str) -> str:
+    """What the posterior of set `name` depends on, but not how it was cut into tasks and shards
+    (vision.scenes_per_task, stimuli.chunk_size: a chain does not see its chunk-mates, tested). It
+    names the full IPE's physics grids, so another chunking of the same posterior reuses them."""
+    spec = stimuli.dataset_specs(cfg)[name]
+    vision = {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k != "scenes_per_task"}
+    recipe = {"pixels": stimuli.pixels_recipe(cfg, spec), "n_scenes": spec.n_scenes, "vision": vision,
+              "revision": VISION_REVISION}
+    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def _chunk_paths(folder: Path, a: int, b: int) -> tuple[Path, Path]:
     return folder / f"chunk-{a:07d}-{b:07d}.samples.parquet", folder / f"chunk-{a:07d}-{b:07d}.scenes.parquet"
 
@@ -210,7 +224,7 @@ def inferred_scenes(cfg: Config, name: str):
     """The full IPE's input on set `name`: (scenes [(scene_id, towers)] for the physics, the digest of the
     posterior they come from, samples, per_scene); the scenes the vision could not read are named."""
     samples, per_scene = run_vision(cfg, name)
-    digest = vision_dir(cfg, name).name
+    digest = posterior_digest(cfg, name)
     report_unread(per_scene, name, posterior=digest)
     return physics_scenes(samples, cfg.physics.n_runs), digest, samples, per_scene
 

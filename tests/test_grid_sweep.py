@@ -15,7 +15,7 @@ from mlflow.tracking import MlflowClient
 from conf import config_from_argv
 from tasks.grid import cell_name, run_grid, stage_dir
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
-from tasks.stimuli import dataset_fingerprint, ensure_datasets, read_dataset
+from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
 from tasks.tracking import tracking_uri
 from helpers import TINY_GRID
 
@@ -27,10 +27,10 @@ TINY = TINY_GRID
 
 
 def cells_of(root, cfg, model, scale):
-    inputs = dataset_fingerprint(cfg, "test")
+    inputs = geometry_fingerprint(cfg, "test")
     if model == "ipe":
-        from tasks.vision import vision_dir
-        inputs = vision_dir(cfg, "test").name
+        from tasks.vision import posterior_digest
+        inputs = posterior_digest(cfg, "test")
     return stage_dir(cfg, model, scale, inputs)
 
 
@@ -112,7 +112,9 @@ def test_same_config_again_reuses_every_stage(first_run, capsys):
     before = {p: p.stat().st_mtime_ns for p in files}
     _, previous = latest_parent(cfg)
     # as a scheduled run with other task sizes: where and how it runs is not what it computes
-    again = grid_sweep.main([f"data_root={root}", *TINY, "tracking.scheduled=true", "physics.scenes_per_task=5"])
+    # (another vision chunking makes another vision folder, the same posterior: the physics is reused)
+    again = grid_sweep.main([f"data_root={root}", *TINY, "tracking.scheduled=true", "physics.scenes_per_task=5",
+                             "vision.scenes_per_task=2"])
     assert {p: p.stat().st_mtime_ns for p in files} == before  # read from disk: a simulated cell is rewritten
     assert again["results_digest"] == out["results_digest"]
     _, last = latest_parent(cfg)
@@ -147,7 +149,7 @@ def test_an_added_sigma_computes_only_its_cells(first_run):
     before = {p: p.stat().st_mtime_ns for p in folder.iterdir()}
     geometry = read_dataset(cfg, "test", GEOMETRY_COLUMNS)
     run_grid(cfg, perfect_scenes(geometry), model="ipe_perfect", force_scale=350.0,
-             inputs_digest=dataset_fingerprint(cfg, "test"), progress=False)
+             inputs_digest=geometry_fingerprint(cfg, "test"), progress=False)
     after = {p: p.stat().st_mtime_ns for p in folder.iterdir()}
     assert {p: after[p] for p in before} == before
     assert sorted(p.name for p in set(after) - set(before)) == [cell_name(0.05, 40.0)]

@@ -148,3 +148,20 @@ def test_shards_are_small_files_in_scene_order(made):
     assert [pq.ParquetFile(p).metadata.num_rows for p in files] == [8, 8, 8, 6]
     ids = read_dataset(cfg, "train", ["scene_index"]).column(0).to_pylist()
     assert ids == list(range(30))
+
+
+def test_each_fingerprint_follows_what_its_reader_depends_on(tmp_path):
+    """The folder (dataset), the images (CNNs) and the towers (perfect IPE) have their own digests: a
+    shard layout changes only the folder's, a rendering setting also the images', the seed all three."""
+    from conf import config_from_argv
+    from tasks.stimuli import dataset_fingerprint, geometry_fingerprint, pixels_fingerprint
+
+    def prints(*args):
+        c = config_from_argv([f"data_root={tmp_path}", *args])
+        return dataset_fingerprint(c, "test"), pixels_fingerprint(c, "test"), geometry_fingerprint(c, "test")
+    d, p, g = prints()
+    assert prints("stimuli.chunk_size=7")[1:] == (p, g) and prints("stimuli.chunk_size=7")[0] != d
+    layout, images, towers = prints("render.image_size=64")
+    assert layout != d and images != p and towers == g
+    assert all(a != b for a, b in zip(prints("seed=3"), (d, p, g)))
+    assert prints("stimuli.n_test=10")[2] != g  # the number of scenes is part of each

@@ -3,7 +3,7 @@ import pyarrow as pa
 import pytest
 
 from conf import config_from_argv
-from tasks.vision import report_unread, run_vision, vision_accuracy, vision_dir
+from tasks.vision import posterior_digest, report_unread, run_vision, vision_accuracy, vision_dir
 
 ARGS = ["stimuli.n_test=6", "render.image_size=64", "render.view_size=64", "vision.steps=200",
         "vision.burn_in=100", "vision.anneal_steps=50", "vision.thin=10", "vision.scenes_per_task=2"]
@@ -28,6 +28,11 @@ def test_chunks_resume_and_give_the_same_posterior(tmp_path, ray_session):
     samples3, scenes3 = run_vision(other, "test", progress=False)
     assert vision_dir(other, "test") != folder
     assert samples3.equals(samples) and scenes3.equals(scenes)
+    # so the posterior's name, which keys the full IPE's physics, leaves the chunking out
+    assert posterior_digest(other, "test") == posterior_digest(cfg, "test")
+    for arg in ("vision.steps=300", "seed=1", "render.view_size=32"):
+        assert posterior_digest(config_from_argv([f"data_root={tmp_path}", *ARGS, arg]), "test") != \
+            posterior_digest(cfg, "test"), arg
 
 
 def test_unread_scenes_are_named_once(capsys):
