@@ -114,16 +114,16 @@ class FlowRun:
         self.client.log_batch(self.run_id, params=_params(cfg.to_dict()))
 
     def __enter__(self):
-        self._sigterm = None
-        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
+        self._handled = threading.current_thread() is threading.main_thread()  # signals reach it only
+        if self._handled:
             def stop(signum, frame):
                 raise Terminated(128 + signum)
             self._sigterm = signal.signal(signal.SIGTERM, stop)
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        if self._sigterm is not None:
-            signal.signal(signal.SIGTERM, self._sigterm)
+        if self._handled:  # None: a handler not set from Python, which cannot be put back; the default then
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if self._sigterm is None else self._sigterm)
         killed = exc_type is not None and issubclass(exc_type, (Terminated, KeyboardInterrupt))
         self.client.set_terminated(self.run_id, "KILLED" if killed else "FAILED" if exc_type else "FINISHED")
         return False
