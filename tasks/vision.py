@@ -204,12 +204,12 @@ def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[
             pa.concat_tables([pq.read_table(p[1], schema=SCENES_SCHEMA) for p in parts]))
 
 
-_NAMED: set[str] = set()  # the posteriors (vision folders) whose unread scenes this process has named
+_NAMED: set[str] = set()  # the posteriors (posterior_digest) whose unread scenes this process has named
 
 
 def report_unread(per_scene: pa.Table, name: str, posterior: str | None = None) -> list[str]:
     """Prints the scenes of set `name` the vision could not read (they have no samples, so the full IPE
-    leaves them out) and returns their ids. Printed once per `posterior` (its vision folder's name) in a
+    leaves them out) and returns their ids. Printed once per `posterior` (its posterior_digest) in a
     process: the paper flow reads the test set's posterior for Experiment 1 and again for the tables."""
     failed = [r for r in per_scene.to_pylist() if r["status"] != "ok"]
     if failed and (posterior is None or posterior not in _NAMED):
