@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import json
 import math
 import os
 import shutil
@@ -148,7 +147,7 @@ def train_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
               "pool": pixels_fingerprint(cfg, "train"), "cache_mb": c.cache_mb, "revision": CNN_REVISION,
               "workers": [c.num_workers, c.cpus_per_worker, "gpu" if gpu else "cpu"],
               "weights": file_digest(c.pretrained_weights) if t.network == "alexnet_pretrained" else ""}
-    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+    return store.recipe_digest(recipe, 12)
 
 
 @functools.lru_cache(maxsize=8)
@@ -170,7 +169,7 @@ def file_digest(path: str) -> str:
 def trial_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
     """What a training's record depends on: its weights and the evaluation sets."""
     recipe = {"train": train_digest(cfg, t, spec, gpu), "eval": {n: pixels_fingerprint(cfg, n) for n in EVAL_SETS}}
-    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+    return store.recipe_digest(recipe, 12)
 
 
 def trained_predictions(cfg: Config, t: Trial) -> Path | None:

@@ -7,8 +7,6 @@ a human-response file exists). Only this driver logs to MLflow.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from pathlib import Path
 
@@ -84,7 +82,7 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     # what we computed: not the published numbers beside them (another PUBLISHED_RESULTS is no new result)
     ours = {f"{m}/{l}": [{k: v for k, v in r.items() if not k.startswith("paper_")} for r in rows]
             for (m, l), rows in grids.items()}
-    results_digest = hashlib.sha256(json.dumps(ours, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    results_digest = store.recipe_digest(ours)
     folder = Path(cfg.data_root) / "reports" / "grid_sweep" / cfg.digest()
     files = write_report(cfg, folder, grids, predictions, human_path if human is not None else None, vision)
     for (model, label), rows in grids.items():

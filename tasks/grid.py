@@ -8,8 +8,6 @@ most the cells in flight. Ray tasks only simulate and return tables; this driver
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +31,7 @@ def stage_dir(cfg: Config, model: str, force_scale: float, inputs_digest: str) -
     p = physics_params(cfg, force_scale)
     recipe = {"seed": cfg.seed, "n_runs": cfg.physics.n_runs, "physics": {k: getattr(p, k) for k in p.__dataclass_fields__},
               "simulator": SIMULATOR_REVISION, "inputs": inputs_digest, "model": model}
-    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    digest = store.recipe_digest(recipe)
     return Path(cfg.data_root) / "predictions" / "grid" / f"{model}-fs{force_scale:g}-{digest}"
 
 

@@ -11,8 +11,6 @@ in DATA_ROOT/human/catch-<digest>.parquet (a few hundred images: seconds, in-pro
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,14 +72,14 @@ def build_design(cfg: Config) -> Design:
     catches = tuple(tuple(cid for cid, g, _, _ in plan if g == gi) for gi in range(len(groups)))
     recipe = {"seed": cfg.seed, "group_size": cfg.human.group_size, "catch_per_kind": cfg.human.catch_per_kind,
               "datasets": {n: dataset_fingerprint(cfg, n) for n in cfg.human.datasets}}
-    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+    digest = store.recipe_digest(recipe)
     return Design(tuple(scene_ids), tuple(tuple(g) for g in groups), catches,
                   {cid: stable for cid, _, _, stable in plan}, digest)
 
 
 def catch_file(cfg: Config, design: Design) -> Path:
     recipe = {"design": design.digest, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render)}
-    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+    digest = store.recipe_digest(recipe)
     return human_dir(cfg) / f"catch-{digest}.parquet"
 
 

@@ -7,7 +7,6 @@ listed twice, a count that is not a whole number, or n_fall outside 0..n_respons
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 from pathlib import Path
 
@@ -26,9 +25,9 @@ def tower_digests(cfg: Config, names) -> dict[str, str]:
     """What the towers of each named set depend on: the seed, the world and the set's recipe. Not how they
     are rendered (a model may see them at another size), nor the set's size (scenes are seeded by index)."""
     from tasks.stimuli import dataset_specs, towers_recipe
+    from tasks.store import recipe_digest
     specs = dataset_specs(cfg)
-    return {n: hashlib.sha256(json.dumps(towers_recipe(cfg, specs[n]), sort_keys=True).encode()).hexdigest()[:16]
-            for n in names if n in specs}
+    return {n: recipe_digest(towers_recipe(cfg, specs[n])) for n in names if n in specs}
 
 
 def responses_path(cfg: Config) -> Path:

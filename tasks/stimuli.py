@@ -9,8 +9,6 @@ a killed run only renders what is missing; a different digest is refused, never 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from pathlib import Path
 
 import pyarrow as pa
@@ -68,8 +66,7 @@ def pixels_recipe(cfg: Config, spec: DatasetSpec) -> dict:
 
 def dataset_digest(cfg: Config, spec: DatasetSpec) -> str:
     """A dataset folder's identity: its pixels' recipe and its shard layout (stimuli.chunk_size)."""
-    recipe = {**pixels_recipe(cfg, spec), "chunk_size": cfg.stimuli.chunk_size}
-    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+    return store.recipe_digest({**pixels_recipe(cfg, spec), "chunk_size": cfg.stimuli.chunk_size})
 
 
 def shard_ranges(n_scenes: int, chunk_size: int) -> list[tuple[int, int]]:
@@ -228,17 +225,13 @@ def dataset_fingerprint(cfg: Config, name: str) -> str:
     return f"{dataset_digest(cfg, spec)}-{spec.n_scenes}"
 
 
-def _fingerprint(recipe: dict, n_scenes: int) -> str:
-    return f"{hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]}-{n_scenes}"
-
-
 def pixels_fingerprint(cfg: Config, name: str) -> str:
     """A set's images and size, whatever its shards: what a CNN's training and evaluation read."""
     spec = dataset_specs(cfg)[name]
-    return _fingerprint(pixels_recipe(cfg, spec), spec.n_scenes)
+    return f"{store.recipe_digest(pixels_recipe(cfg, spec))}-{spec.n_scenes}"
 
 
 def geometry_fingerprint(cfg: Config, name: str) -> str:
     """A set's towers and size, however rendered and sharded: the perfect-perception IPE's input."""
     spec = dataset_specs(cfg)[name]
-    return _fingerprint(towers_recipe(cfg, spec), spec.n_scenes)
+    return f"{store.recipe_digest(towers_recipe(cfg, spec))}-{spec.n_scenes}"

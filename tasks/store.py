@@ -5,6 +5,7 @@ so a file that exists under its final name is complete.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -13,6 +14,12 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+
+def recipe_digest(recipe, length: int = 16) -> str:
+    """A short stable digest of a JSON-able recipe (keys sorted; other values by str): the name of what an
+    output depends on, in folder names, digests and tags."""
+    return hashlib.sha256(json.dumps(recipe, sort_keys=True, default=str).encode()).hexdigest()[:length]
 
 
 def _read_umask() -> int:

@@ -16,8 +16,6 @@ it runs in (tested).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
@@ -160,7 +158,7 @@ def posterior_digest(cfg: Config, name: str) -> str:
     vision = {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k != "scenes_per_task"}
     recipe = {"pixels": stimuli.pixels_recipe(cfg, spec), "n_scenes": spec.n_scenes, "vision": vision,
               "revision": VISION_REVISION}
-    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+    return store.recipe_digest(recipe)
 
 
 def _chunk_paths(folder: Path, a: int, b: int) -> tuple[Path, Path]:
