@@ -34,7 +34,7 @@ from ipe.vision import ObservationError, VisionParams, infer_towers, observation
 from tasks import store
 from tasks.runtime import init_ray
 from tasks import stimuli
-from tasks.stimuli import VIEW_COLUMNS, camera_distribution, dataset_fingerprint
+from tasks.stimuli import VIEW_COLUMNS, camera_distribution
 
 SEED_TAG = "ipe_vision"
 SAMPLES_SCHEMA = pa.schema([
@@ -144,12 +144,6 @@ def infer_chunk(scenes: list[dict], params: VisionParams, cams, seed: int, block
 _infer_chunk_task = ray.remote(max_retries=3, num_returns=2)(infer_chunk)
 
 
-def vision_dir(cfg: Config, name: str) -> Path:
-    digest = cfg.digest("vision", "render", "world")
-    return (Path(cfg.data_root) / "vision" / name
-            / f"{dataset_fingerprint(cfg, name)}-{digest}-r{VISION_REVISION}-s{cfg.seed}")
-
-
 def posterior_digest(cfg: Config, name: str) -> str:
     """What the posterior of set `name` depends on, but not how it was cut into tasks and shards
     (vision.scenes_per_task, stimuli.chunk_size: a chain does not see its chunk-mates, tested). It
@@ -159,6 +153,13 @@ def posterior_digest(cfg: Config, name: str) -> str:
     recipe = {"pixels": stimuli.pixels_recipe(cfg, spec), "n_scenes": spec.n_scenes, "vision": vision,
               "revision": VISION_REVISION}
     return store.recipe_digest(recipe)
+
+
+def vision_dir(cfg: Config, name: str) -> Path:
+    """Where the posterior of set `name` is stored: named by what it depends on (posterior_digest) and
+    by the chunking its files follow (chunk-<a>-<b>, vision.scenes_per_task scenes each)."""
+    return (Path(cfg.data_root) / "vision" / name
+            / f"{posterior_digest(cfg, name)}-t{cfg.vision.scenes_per_task}")
 
 
 def _chunk_paths(folder: Path, a: int, b: int) -> tuple[Path, Path]:
