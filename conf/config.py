@@ -27,6 +27,10 @@ DATASET_NAMES = (
     "transfer3", "transfer5",
 )
 
+# What the paper's participants judged: the test set (Experiments 1, 2), the boundary cases (Figure 6) and
+# the 3- and 5-block sets (Table 3). Not the training pool, nor the barely unstable set (CNNs only).
+HUMAN_DATASETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "transfer3", "transfer5")
+
 
 class ConfigError(ValueError):
     """A bad key or value; the message names the key and what is allowed."""
@@ -186,7 +190,8 @@ class TrackingConf:
 
 @dataclass(frozen=True)
 class HumanConf:
-    datasets: tuple = _f(("test",), "datasets whose images the behavioural experiment shows", choices=DATASET_NAMES)
+    datasets: tuple = _f(HUMAN_DATASETS, "datasets whose images the behavioural experiment shows (the paper's "
+                                         "humans judged Experiments 1, 3 and 4's sets)", choices=DATASET_NAMES)
     group_size: int = _f(10, "test images per group (the paper's 10); a remainder forms one smaller group", min=1)
     catch_per_kind: int = _f(2, "easy catch trials per group of each kind, stable and unstable (the paper's 2 + 2)",
                              min=1)

@@ -47,9 +47,10 @@ def _error(status: int, message: str) -> Response:
 def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_token: str) -> Starlette:
     """`images`: trial id -> PNG bytes; `wanted`: valid responses per group."""
     by_key = {store.image_key(t): png for t, png in images.items()}
-    # The one value the page states before a session exists (a remainder group may be smaller).
-    n_trials = max(len(store.design.trials(g)) for g in range(len(store.design.groups)))
-    page = (WEB / "index.html").read_text().replace("{{N_TRIALS}}", str(n_trials)).encode()
+    # The one value the page states before a session exists: a remainder group is smaller.
+    sizes = {len(store.design.trials(g)) for g in range(len(store.design.groups))}
+    n_trials = str(max(sizes)) if len(sizes) == 1 else f"{min(sizes)} to {max(sizes)}"
+    page = (WEB / "index.html").read_text().replace("{{N_TRIALS}}", n_trials).encode()
     static = {name: (WEB / name).read_bytes() for name in STATIC_TYPES}
 
     def index(request: Request):
@@ -72,14 +73,20 @@ def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_
         # JSON only: a cross-site form cannot send it without a CORS preflight, which we never grant.
         if request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
             raise ProtocolError("send JSON (Content-Type: application/json)")
-        if int(request.headers.get("content-length") or 0) > MAX_BODY:
+        try:
+            declared = int(request.headers.get("content-length") or 0)
+        except ValueError:
+            raise ProtocolError("Content-Length: must be a whole number of bytes") from None
+        if declared > MAX_BODY:
             raise ProtocolError("request too large")
-        body = await request.body()
-        if len(body) > MAX_BODY:
-            raise ProtocolError("request too large")
+        body = b""
+        async for chunk in request.stream():  # a chunked body has no Content-Length: count as it comes
+            body += chunk
+            if len(body) > MAX_BODY:
+                raise ProtocolError("request too large")
         try:
             data = json.loads(body)
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: thousands of nested brackets
             raise ProtocolError("the request body is not valid JSON") from None
         if not isinstance(data, dict):
             raise ProtocolError("the request body must be a JSON object")
@@ -106,7 +113,7 @@ def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_
         return store.state(data.get("token"))
 
     def answer(data):
-        return store.answer(data.get("token"), data.get("position"), data.get("answer"), data.get("rt_ms"))
+        return store.answer(data.get("token"), data.get("position"), data.get("answer"), data.get("rt_ms"), wanted)
 
     def authorised(request: Request) -> bool:
         given = request.query_params.get("token", "")
@@ -118,13 +125,16 @@ def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_
         rows = store.progress(wanted)
         total = sum(min(r["valid"], wanted) for r in rows)
         body = "".join(f"<tr><td>{r['group']}</td><td>{r['valid']}</td><td>{r['excluded']}</td>"
-                       f"<td>{r['in_progress']}</td><td>{html.escape(_bar(r['valid'], wanted))}</td></tr>"
-                       for r in rows)
+                       f"<td>{r['in_progress']}</td><td>{r['idle']}</td>"
+                       f"<td>{html.escape(_bar(r['valid'], wanted))}</td></tr>" for r in rows)
         return _secure(HTMLResponse(
             "<!doctype html><meta charset=utf-8><title>Experiment progress</title>"
             "<link rel=stylesheet href=/static/style.css><main class=admin><h1>Progress</h1>"
             f"<p>{total} of {wanted * len(rows)} valid responses ({len(rows)} groups, {wanted} wanted each).</p>"
-            "<table><tr><th>group</th><th>valid</th><th>excluded</th><th>in progress</th><th></th></tr>"
+            f"<p>In progress: unfinished, seen in the last {store.timeout_s / 60:g} minutes (they hold a place in "
+            "their group); idle: unfinished and silent longer, which may still finish while their group has room."
+            "</p><table><tr><th>group</th><th>valid</th><th>excluded</th><th>in progress</th><th>idle</th>"
+            "<th></th></tr>"
             f"{body}</table></main>"))
 
     def admin_json(request: Request):

@@ -24,7 +24,7 @@ from ipe.seeding import rng_for
 from ipe.world import visual_instability
 from tasks import store
 from tasks.human_protocol import catch_plan, catch_tower, make_groups
-from tasks.stimuli import camera_distribution, dataset_fingerprint, read_dataset
+from tasks.stimuli import camera_distribution, dataset_fingerprint, pixels_fingerprint, read_dataset
 
 CATCH_SCHEMA = pa.schema([("scene_id", pa.string()), ("group", pa.int32()), ("n_blocks", pa.int8()),
                           ("block_x", pa.list_(pa.float64())), ("block_y", pa.list_(pa.float64())),
@@ -37,7 +37,8 @@ class Design:
     groups: tuple  # tuple of tuples of test scene ids
     catches: tuple  # per group, its catch ids (stable ones first)
     catch_stable: dict  # catch id -> True if stable
-    digest: str  # what the groups and catch trials depend on: a database is bound to one design
+    digest: str  # what the groups, catch trials and images depend on: a database is bound to one design
+    legacy_digest: str = ""  # the same design as digested before 2026-12 (with the stimuli's shard size)
 
     def trials(self, group: int) -> list[str]:
         return list(self.groups[group]) + list(self.catches[group])
@@ -71,10 +72,12 @@ def build_design(cfg: Config) -> Design:
     plan = catch_plan(len(groups), cfg.human.catch_per_kind)
     catches = tuple(tuple(cid for cid, g, _, _ in plan if g == gi) for gi in range(len(groups)))
     recipe = {"seed": cfg.seed, "group_size": cfg.human.group_size, "catch_per_kind": cfg.human.catch_per_kind,
-              "datasets": {n: dataset_fingerprint(cfg, n) for n in cfg.human.datasets}}
-    digest = store.recipe_digest(recipe)
+              "datasets": {n: pixels_fingerprint(cfg, n) for n in cfg.human.datasets}}
+    # The images shown and the scene ids, not how the stimuli are sharded (stimuli.chunk_size changes no
+    # image). Databases made before were bound to a digest with the shard layout: still accepted.
+    legacy = {**recipe, "datasets": {n: dataset_fingerprint(cfg, n) for n in cfg.human.datasets}}
     return Design(tuple(scene_ids), tuple(tuple(g) for g in groups), catches,
-                  {cid: stable for cid, _, _, stable in plan}, digest)
+                  {cid: stable for cid, _, _, stable in plan}, store.recipe_digest(recipe), store.recipe_digest(legacy))
 
 
 def catch_file(cfg: Config, design: Design) -> Path:

@@ -4,11 +4,14 @@ The file is a CSV with the header `scene_id,n_responses,n_fall`: one row per ima
 datasets, in dataset and scene order, counting only participants who finished their group and
 answered every catch trial correctly (n_responses may be 0 for a group nobody has done yet). Catch
 trials are not in it. Beside it, `<name>.summary.json` says who was excluded and why (by session
-number, not by platform id), and each group's progress. Both are written atomically.
+number, not by platform id), and each group's progress. Both are written atomically, the CSV first;
+the summary names the CSV's sha256, so an export killed between the two leaves a summary that the
+analyses see does not describe the file (tasks.responses).
 """
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 from collections import Counter
 from pathlib import Path
@@ -33,14 +36,16 @@ def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted:
     w = csv.writer(out, lineterminator="\n")
     w.writerow(HEADER)
     w.writerows(rows)
-    store.write_text(out.getvalue(), responses)
+    text = out.getvalue()
+    store.write_text(text, responses)
 
     n_groups = len(design.groups)
     valid = Counter(s["group"] for s, (_, _, reason) in zip(sessions, judged) if reason is None)
     excluded = [{"session": s["session"], "group": s["group"], "reason": reason}
                 for s, (_, _, reason) in zip(sessions, judged) if reason is not None]
     summary = {
-        "responses_file": str(responses), "design": design.digest, "towers": towers or {},
+        "responses_file": str(responses), "responses_sha256": hashlib.sha256(text.encode()).hexdigest(),
+        "design": design.digest, "towers": towers or {},
         "n_sessions": len(sessions), "n_valid": len(sessions) - len(excluded), "n_excluded": len(excluded),
         "excluded_by_kind": dict(Counter(e["reason"].split(":")[0] for e in excluded)),
         "excluded": excluded,

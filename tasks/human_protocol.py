@@ -96,9 +96,11 @@ def trial_order(group_scenes, group_catches, session_seed: int) -> list[str]:
 
 
 def validate_participant_id(value) -> str:
+    """The id in upper case: platforms' ids are case-insensitive (MTurk's are upper case, Prolific's
+    lower-case hex), so 'a1b2' and 'A1B2' are one participant, who never gets a group twice."""
     if not isinstance(value, str) or not PARTICIPANT_ID.fullmatch(value.strip()):
         raise ProtocolError("participant id: 1 to 64 letters, digits, '-' or '_' (as your platform gave it)")
-    return value.strip()
+    return value.strip().upper()
 
 
 def validate_answer(value) -> str:
@@ -143,14 +145,15 @@ def exclusion_reason(order, answers: dict[int, str], catch_truth: dict[str, bool
 # ------------------------------------------------------------------ assignment and export
 
 def pick_group(valid_done: list[int], in_progress: list[int], wanted: int, taken=()) -> int | None:
-    """The least-complete group still short of `wanted` valid responses, counting sessions under way
-    (so a burst of arrivals spreads over groups); ties go to the lowest index. `taken`: groups this
-    participant already did, never offered again. None: nothing left for this participant."""
+    """The least-complete group whose valid responses plus sessions under way are still short of
+    `wanted` (so a burst of arrivals spreads over groups, and no group collects more than `wanted`
+    while its sessions finish); ties go to the lowest index. `taken`: groups this participant already
+    did, never offered again. None: nothing open for this participant now."""
     best, best_load = None, None
     for g, (done, busy) in enumerate(zip(valid_done, in_progress)):
-        if done >= wanted or g in taken:
-            continue
         load = done + busy
+        if load >= wanted or g in taken:
+            continue
         if best_load is None or load < best_load:
             best, best_load = g, load
     return best

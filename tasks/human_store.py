@@ -71,9 +71,12 @@ class ResponseStore:
             if found is None:
                 self.db.execute("INSERT INTO meta VALUES ('design', ?)", (design.digest,))
                 self.db.execute("INSERT INTO meta VALUES ('image_secret', ?)", (secrets.token_hex(16),))
+            elif found[0] == design.legacy_digest and design.legacy_digest:  # the same design, digested as before
+                self.db.execute("UPDATE meta SET value=? WHERE key='design'", (design.digest,))
             elif found[0] != design.digest:
                 raise ConfigError(f"{self.path} holds responses to another design (digest {found[0]}, this config "
-                                  f"gives {design.digest}): choose another human.db= or data_root=")
+                                  f"gives {design.digest}: other seed, human.datasets, group sizes or stimuli): "
+                                  f"give the config it was made with, or choose another human.db= or data_root=")
         self.image_secret = self.db.execute("SELECT value FROM meta WHERE key='image_secret'").fetchone()[0]
 
     def close(self):
@@ -85,11 +88,23 @@ class ResponseStore:
         class Tx:  # one lock, one immediate transaction: committed on success, rolled back on error
             def __enter__(self):
                 store._lock.acquire()
-                store.db.execute("BEGIN IMMEDIATE")
+                try:  # BEGIN fails when another process holds the write lock past the busy timeout
+                    store.db.execute("BEGIN IMMEDIATE")
+                except BaseException:
+                    store._lock.release()  # else every later request would wait for this lock forever
+                    raise
 
             def __exit__(self, exc_type, *_):
                 try:
-                    store.db.execute("ROLLBACK" if exc_type else "COMMIT")
+                    if exc_type:
+                        store.db.execute("ROLLBACK")
+                    else:
+                        try:
+                            store.db.execute("COMMIT")
+                        except BaseException:  # e.g. the disk is full: nothing of it is acknowledged
+                            if store.db.in_transaction:
+                                store.db.execute("ROLLBACK")
+                            raise
                 finally:
                     store._lock.release()
         return Tx()
@@ -100,61 +115,92 @@ class ResponseStore:
 
     # -------------------------------------------------------------- participants
 
-    def _loads(self, now: float) -> tuple[list[int], list[int]]:
+    def _loads(self, now: float, but: int | None = None) -> tuple[list[int], list[int]]:
+        """(valid finished, live unfinished) sessions per group; live: seen within the timeout. `but`: a
+        session not to count as live (the one asking)."""
         n = len(self.design.groups)
         done, busy = [0] * n, [0] * n
         for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NOT NULL "
                                     "AND exclusion IS NULL GROUP BY group_index"):
             done[g] = c
         for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NULL "
-                                    "AND last_seen > ? GROUP BY group_index", (now - self.timeout_s,)):
+                                    "AND last_seen > ? AND id IS NOT ? GROUP BY group_index",
+                                    (now - self.timeout_s, but)):
             busy[g] = c
         return done, busy
 
+    def _has_room(self, sid: int, g: int, last_seen: float, wanted: int, now: float) -> bool:
+        """A live session keeps its place; a timed-out one gave it up, and may go on only while its group
+        is still short of `wanted` counting the others under way (so no group collects more)."""
+        if last_seen > now - self.timeout_s:
+            return True
+        done, busy = self._loads(now, but=sid)
+        return done[g] + busy[g] < wanted
+
     def start(self, participant_id, wanted: int, now: float | None = None) -> tuple[str, dict]:
-        """A new session on the least-complete group this participant has not done: (token, state)."""
+        """(token, state): this participant's own unfinished session if it may go on (a closed tab, another
+        browser: the id is all they have), else a new one on the least-complete open group they have not
+        done. Resuming issues a new token, so an older tab of that session stops answering."""
         pid = validate_participant_id(participant_id)
         now = time.time() if now is None else now
+        token = secrets.token_urlsafe(32)
         with self._tx():
+            mine = self.db.execute("SELECT id, group_index, last_seen FROM sessions WHERE participant_id=? AND "
+                                   "finished IS NULL ORDER BY id DESC LIMIT 1", (pid,)).fetchone()
+            if mine is not None and self._has_room(*mine, wanted, now):
+                self.db.execute("UPDATE sessions SET token_hash=?, last_seen=? WHERE id=?", (_hash(token), now, mine[0]))
+                return token, self._state(token)
             taken = {g for (g,) in self.db.execute("SELECT group_index FROM sessions WHERE participant_id=?", (pid,))}
-            g = pick_group(*self._loads(now), wanted, taken)
+            done, busy = self._loads(now)
+            g = pick_group(done, busy, wanted, taken)
             if g is None:
+                if any(d < wanted for i, d in enumerate(done) if i not in taken):
+                    raise DuplicateError("every group still open is being judged by others right now: "
+                                         "please try again later")
                 raise DuplicateError("there is no group left for this participant id: thank you, you are done"
                                      if taken else "the experiment has all the responses it needs: thank you")
             order = trial_order(self.design.groups[g], self.design.catches[g],
                                 derive_seed(self.seed, "human", "order", pid, g))
-            token = secrets.token_urlsafe(32)
             self.db.execute("INSERT INTO sessions (participant_id, token_hash, group_index, trial_order, started, "
                             "last_seen) VALUES (?, ?, ?, ?, ?, ?)", (pid, _hash(token), g, json.dumps(order), now, now))
-        return token, self.state(token)
+            return token, self._state(token)
 
     def _session(self, token):
         if not isinstance(token, str) or not 20 <= len(token) <= 100:
             raise SessionError("no such session: start again from the experiment's link")
-        row = self.db.execute("SELECT id, group_index, trial_order, finished, completion_code FROM sessions "
-                              "WHERE token_hash=?", (_hash(token),)).fetchone()
+        row = self.db.execute("SELECT id, group_index, trial_order, finished, completion_code, last_seen "
+                              "FROM sessions WHERE token_hash=?", (_hash(token),)).fetchone()
         if row is None:
             raise SessionError("no such session: start again from the experiment's link")
-        sid, g, order, finished, code = row
+        sid, g, order, finished, code, last_seen = row
         n_answered = self.db.execute("SELECT COUNT(*) FROM answers WHERE session_id=?", (sid,)).fetchone()[0]
-        return sid, g, json.loads(order), finished, code, n_answered
+        return sid, g, json.loads(order), finished, code, n_answered, last_seen
 
-    def state(self, token) -> dict:
-        """What the page needs to show the session, also after a reload or a server restart."""
-        with self._lock:
-            _, g, order, finished, code, n_answered = self._session(token)
+    def _state(self, token) -> dict:
+        _, g, order, finished, code, n_answered, _ = self._session(token)
         return {"group": g, "n_trials": len(order), "next": n_answered,
                 "images": [f"/img/{self.image_key(t)}.png" for t in order],
                 "done": finished is not None, "completion_code": code}
 
-    def answer(self, token, position, answer, rt_ms=None, now: float | None = None) -> dict:
-        """Record one answer (committed when this returns); the last one finishes the session."""
+    def state(self, token) -> dict:
+        """What the page needs to show the session, also after a reload or a server restart."""
+        with self._lock:
+            return self._state(token)
+
+    def answer(self, token, position, answer, rt_ms=None, wanted: int | None = None,
+               now: float | None = None) -> dict:
+        """Record one answer (committed when this returns); the last one finishes the session. `wanted`:
+        valid responses per group; given, a session that timed out may go on only while its group has
+        room (None: it always may)."""
         answer, rt_ms = validate_answer(answer), validate_rt(rt_ms)
         now = time.time() if now is None else now
         with self._tx():
-            sid, g, order, finished, code, n_answered = self._session(token)
+            sid, g, order, finished, code, n_answered, last_seen = self._session(token)
             if finished is not None:
                 raise DuplicateError("this group is already finished; answers cannot be changed")
+            if wanted is not None and not self._has_room(sid, g, last_seen, wanted, now):
+                raise DuplicateError(f"this session was idle for more than {self.timeout_s / 60:g} minutes and "
+                                     "others have since completed its group: thank you for your time")
             position = validate_position(position, n_answered, len(order))
             self.db.execute("INSERT INTO answers VALUES (?, ?, ?, ?, ?, ?)",
                             (sid, position, order[position], answer, rt_ms, now))
@@ -173,15 +219,20 @@ class ResponseStore:
     # -------------------------------------------------------------- the operator's views
 
     def progress(self, wanted: int, now: float | None = None) -> list[dict]:
+        """Per group: valid (finished, catch trials right), excluded (finished, a catch trial wrong),
+        in progress (unfinished, seen within the timeout) and idle (unfinished, timed out) sessions."""
         now = time.time() if now is None else now
         with self._lock:
             done, busy = self._loads(now)
-            excluded = [0] * len(done)
+            excluded, idle = [0] * len(done), [0] * len(done)
             for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE exclusion IS NOT NULL "
                                         "GROUP BY group_index"):
                 excluded[g] = c
-        return [{"group": g, "valid": done[g], "excluded": excluded[g], "in_progress": busy[g], "wanted": wanted}
-                for g in range(len(done))]
+            for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NULL "
+                                        "AND last_seen <= ? GROUP BY group_index", (now - self.timeout_s,)):
+                idle[g] = c
+        return [{"group": g, "valid": done[g], "excluded": excluded[g], "in_progress": busy[g], "idle": idle[g],
+                 "wanted": wanted} for g in range(len(done))]
 
     def sessions(self) -> list[dict]:
         """Every session with its answers by position (for the export)."""

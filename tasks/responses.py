@@ -7,6 +7,7 @@ listed twice, a count that is not a whole number, or n_fall outside 0..n_respons
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 from pathlib import Path
 
@@ -102,9 +103,15 @@ def _check_same_towers(cfg: Config, path: Path) -> None:
     if not summary.exists():
         return
     try:
-        saw = json.loads(summary.read_text()).get("towers") or {}
+        meta = json.loads(summary.read_text())
+        saw = meta.get("towers") or {}
     except (OSError, ValueError, AttributeError):
         raise ConfigError(f"human.responses: {summary} beside it is not the export's JSON summary") from None
+    sha = meta.get("responses_sha256")
+    if sha and sha != hashlib.sha256(path.read_bytes()).hexdigest():
+        raise ConfigError(f"human.responses: {summary} beside it describes another version of {path.name} (an "
+                          f"export that did not finish, or the file was edited): run the export again, or "
+                          f"remove the summary to take the file as it is")
     ours = tower_digests(cfg, saw)
     for name, digest in saw.items():
         if name in ours and ours[name] != digest:

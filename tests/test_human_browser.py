@@ -1,6 +1,7 @@
 """The web experiment end to end: the real flow serves it, a real headless chromium (Debian's, driven by
 Playwright) completes a group as a participant would, then the export's counts are checked; the
 server's refusals are checked over real HTTP. CI needs `apt-get install -y chromium`."""
+import http.client
 import json
 import os
 import subprocess
@@ -30,8 +31,8 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 ADMIN = "test-admin-token-123"
-SMALL = ["stimuli.datasets=[test]", "stimuli.n_test=10", "stimuli.chunk_size=10", "render.image_size=64",
-         "render.view_size=32", f"human.admin_token={ADMIN}"]
+SMALL = ["stimuli.datasets=[test]", "human.datasets=[test]", "stimuli.n_test=10", "stimuli.chunk_size=10",
+         "render.image_size=64", "render.view_size=32", f"human.admin_token={ADMIN}"]
 
 
 @pytest.fixture(scope="module")
@@ -165,7 +166,11 @@ def test_the_server_refuses_what_it_must(served):
     s, a = post(base, "/api/start", {"participant_id": "API-1"})
     s2, b = post(base, "/api/start", {"participant_id": "API-2"})
     assert s == s2 == 200 and a["n_trials"] == 14 and a["next"] == 0
-    assert post(base, "/api/start", {"participant_id": "API-1"})[0] == 409  # same group twice
+    # the same id again (a closed tab, another browser): its own unfinished session, under a new token
+    s3, a2 = post(base, "/api/start", {"participant_id": "api-1"})  # ids are case-insensitive
+    assert s3 == 200 and a2["group"] == a["group"] and a2["images"] == a["images"] and a2["token"] != a["token"]
+    assert post(base, "/api/state", {"token": a["token"]})[0] == 403  # the older tab stops answering
+    a = a2
     status, err = post(base, "/api/start", {"participant_id": "bad id; --"})
     assert status == 400 and "participant id" in err["error"]
     assert post(base, "/api/answer", {"token": a["token"], "position": 0, "answer": "fall"})[0] == 200
@@ -179,6 +184,23 @@ def test_the_server_refuses_what_it_must(served):
         status, r = post(base, "/api/answer", {"token": b["token"], "position": pos, "answer": "fall"})
         assert status == 200
     assert r["done"] and r["completion_code"]
+    # a body sent in chunks has no Content-Length: refused as soon as it passes the limit, while the
+    # client is still sending (the body never ends here: a server that read it whole would never answer)
+    conn = http.client.HTTPConnection("127.0.0.1", int(base.rsplit(":", 1)[1]), timeout=10)
+    conn.putrequest("POST", "/api/start")
+    conn.putheader("Content-Type", "application/json")
+    conn.putheader("Transfer-Encoding", "chunked")
+    conn.endheaders()
+    for _ in range(8):
+        conn.send(b"400\r\n" + b" " * 0x400 + b"\r\n")
+    resp = conn.getresponse()
+    assert resp.status == 400 and b"too large" in resp.read()
+    conn.close()
+    deep = urllib.request.Request(base + "/api/start", data=b"[" * 3000, method="POST",
+                                  headers={"Content-Type": "application/json"})
+    with pytest.raises(urllib.error.HTTPError) as e:
+        urllib.request.urlopen(deep, timeout=10)
+    assert e.value.code == 400 and b"not valid JSON" in e.value.read()
     assert get_status(base + "/img/" + "0" * 24 + ".png")[0] == 404
     assert get_status(base + "/img/..%2F..%2Fetc%2Fpasswd.png")[0] == 404
     assert get_status(base + "/static/..%2Fhuman_app.py")[0] == 404

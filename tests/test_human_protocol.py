@@ -72,7 +72,7 @@ def test_bad_participant_ids_are_refused(bad):
 
 
 def test_answers_positions_and_times_are_validated():
-    assert validate_participant_id(" A3X_9-k ") == "A3X_9-k"
+    assert validate_participant_id(" A3X_9-k ") == "A3X_9-K"  # platforms' ids are case-insensitive
     assert validate_answer("fall") == "fall"
     for bad in ("FALL", "maybe", 1, None):
         with pytest.raises(ProtocolError, match="answer"):
@@ -168,7 +168,7 @@ def test_answers_are_bound_to_the_session_token(tmp_path):
         rs.answer(None, 0, "fall")
     rs.answer(tb, 0, "stand")  # bob's token answers bob's trial 0 only
     assert rs.state(ta)["next"] == 1 and rs.state(tb)["next"] == 1
-    row = rs.db.execute("SELECT token_hash FROM sessions WHERE participant_id='alice'").fetchone()
+    row = rs.db.execute("SELECT token_hash FROM sessions WHERE participant_id='ALICE'").fetchone()
     assert ta not in row[0]  # only a hash is stored
 
 
@@ -198,8 +198,94 @@ def test_another_design_is_refused(tmp_path):
         ResponseStore(tmp_path / "r.sqlite", other, seed=7)
 
 
+def test_no_group_collects_more_than_it_wants(tmp_path):
+    """Sessions under way hold their group's places; one idle past the timeout gives its place up, and may
+    finish only while its group still has room."""
+    d = toy_design(ids=IDS[:10])  # one group
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7, timeout_s=60)
+    tokens = [rs.start(f"P{i}", 3, now=0)[0] for i in range(3)]
+    with pytest.raises(DuplicateError, match="being judged by others"):
+        rs.start("P3", 3, now=10)
+    assert [r["in_progress"] for r in rs.progress(3, now=10)] == [3]
+    # two minutes later all three are idle: newcomers take the places, finish, and the idle ones are refused
+    late = [rs.start(f"Q{i}", 3, now=120)[0] for i in range(3)]
+    assert rs.progress(3, now=120)[0]["idle"] == 3
+    for t in late:
+        for pos in range(14):
+            rs.answer(t, pos, _right_or_fall(rs, d, t, pos), wanted=3, now=130)
+    with pytest.raises(DuplicateError, match="others have since completed its group"):
+        rs.answer(tokens[0], 0, "fall", wanted=3, now=140)
+    s = export_responses(rs, d, tmp_path / "h.csv", wanted=3)
+    assert s["groups"] == [{"group": 0, "valid": 3, "wanted": 3}]
+    assert {n for _, n, _ in read_responses(tmp_path / "h.csv")} == {3}
+    with pytest.raises(DuplicateError, match="all the responses it needs"):
+        rs.start("R", 3, now=150)
+
+
+def test_an_idle_session_may_finish_while_its_group_has_room(tmp_path):
+    d = toy_design(ids=IDS[:10])
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7, timeout_s=60)
+    token, _ = rs.start("slow", 3, now=0)
+    assert rs.answer(token, 0, "fall", wanted=3, now=1000)["next"] == 1  # nobody took its place
+
+
+def _right_or_fall(rs, d, token, pos):
+    t = _order(rs, token)[pos]
+    return correct(d, t) if t in d.catch_stable else "fall"
+
+
+def test_a_participant_comes_back_to_their_own_session(tmp_path):
+    """A closed tab or another browser: the id resumes the unfinished session (new token; the old one
+    stops working). Ids are case-insensitive, so another spelling is the same participant."""
+    d = toy_design()
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    t1, st = rs.start("w1a", 80)
+    rs.answer(t1, 0, "fall")
+    rs.answer(t1, 1, "stand")
+    t2, st2 = rs.start("W1A", 80)
+    assert t2 != t1 and (st2["group"], st2["next"], st2["images"]) == (st["group"], 2, st["images"])
+    with pytest.raises(SessionError):
+        rs.state(t1)
+    for pos in range(2, 14):
+        rs.answer(t2, pos, _right_or_fall(rs, d, t2, pos))
+    assert rs.state(t2)["done"]  # a reload after the end shows the code again
+    t3, st3 = rs.start("w1A", 80)  # finished: the next group is a new session
+    assert st3["group"] != st["group"] and st3["next"] == 0
+    assert len(rs.sessions()) == 2
+
+
+def test_a_locked_database_fails_one_request_not_the_server(tmp_path):
+    """BEGIN IMMEDIATE fails while another process holds the write lock; the store's own lock must be
+    released, or every later request would hang."""
+    import sqlite3
+    d = toy_design()
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    rs.db.execute("PRAGMA busy_timeout=50")
+    token, _ = rs.start("lock", 80)
+    other = sqlite3.connect(tmp_path / "r.sqlite", isolation_level=None)
+    other.execute("BEGIN IMMEDIATE")
+    with pytest.raises(sqlite3.OperationalError, match="locked"):
+        rs.answer(token, 0, "fall")
+    other.execute("ROLLBACK")
+    assert rs._lock.acquire(timeout=1)
+    rs._lock.release()
+    assert rs.answer(token, 0, "fall")["next"] == 1
+
+
+def test_a_store_made_before_the_shard_free_digest_is_taken(tmp_path):
+    """Databases bound to the design's older digest (which had the stimuli's shard size) still open."""
+    old = toy_design()
+    old = Design(old.scene_ids, old.groups, old.catches, old.catch_stable, "old-digest")
+    ResponseStore(tmp_path / "r.sqlite", old, seed=7).close()
+    new = Design(old.scene_ids, old.groups, old.catches, old.catch_stable, "new-digest", legacy_digest="old-digest")
+    ResponseStore(tmp_path / "r.sqlite", new, seed=7).close()
+    ResponseStore(tmp_path / "r.sqlite", Design(old.scene_ids, old.groups, old.catches, old.catch_stable,
+                                                "new-digest"), seed=7)  # migrated to the new digest
+
+
 def test_an_acknowledged_answer_survives_a_crash(tmp_path):
-    """A real process answers, then dies without closing anything; the answer is there afterwards."""
+    """A real process answers, then dies without closing anything; the answer is there afterwards. (This
+    is the server process's crash; a machine's crash is SQLite's synchronous=FULL, not tested here.)"""
     code = textwrap.dedent(f"""
         import os, sys
         sys.path.insert(0, {str(tmp_path)!r})

@@ -71,3 +71,22 @@ def test_an_export_of_other_images_is_refused(tmp_path):
                                       "render.image_size=64", "stimuli.chunk_size=10"]))
     with pytest.raises(ConfigError, match="human.responses: .* holds judgments of other towers of 'test'"):
         check_responses(cfg)
+
+
+def test_a_summary_of_another_version_of_the_file_is_refused(tmp_path):
+    """The export writes the CSV, then its summary with the CSV's sha256: a kill between the two (or an
+    edit of the CSV) leaves a summary that does not describe the file, which the analyses refuse."""
+    import hashlib
+    import json
+
+    from conf import ConfigError
+    from tasks.responses import check_responses, tower_digests, summary_path
+    p = write(tmp_path, "scene_id,n_responses,n_fall\ntest-000000,4,1\n")
+    cfg = config_from_argv([f"data_root={tmp_path}", f"human.responses={p}"])
+    towers = tower_digests(cfg, ["test"])
+    summary_path(p).write_text(json.dumps({"towers": towers,
+                                           "responses_sha256": hashlib.sha256(p.read_bytes()).hexdigest()}))
+    check_responses(cfg)
+    p.write_text("scene_id,n_responses,n_fall\ntest-000000,5,1\n")
+    with pytest.raises(ConfigError, match="describes another version of .*: run the export again"):
+        check_responses(cfg)

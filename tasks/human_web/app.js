@@ -23,8 +23,8 @@
     return data;
   }
   function finish(code) {
+    // The token stays: a reload of this tab shows the code again (the server still knows the session).
     $("completion-code").textContent = code;
-    sessionStorage.removeItem("token");
     session = null;
     show("done");
   }
@@ -90,7 +90,10 @@
   document.addEventListener("DOMContentLoaded", async () => {
     const q = new URLSearchParams(location.search);
     const id = q.get("workerId") || q.get("PROLIFIC_PID") || q.get("participant") || "";
-    if (id) $("participant-id").value = id;
+    if (id) {  // the platform's id: shown, not edited (another id would be another participant)
+      $("participant-id").value = id;
+      $("participant-id").readOnly = true;
+    }
     $("start-form").addEventListener("submit", async (ev) => {
       ev.preventDefault();
       $("start").disabled = true;
