@@ -12,7 +12,8 @@
 3. Accuracy (--accuracy N scenes per set): 4-block balanced test-like towers (offset sd 0.29) and
    3-/5-block transfer-like towers (the balancing sd): median horizontal error of the posterior mean
    per block (blocks above the bottom one, which is fixed at the origin), share of scenes whose
-   posterior number of blocks is right, acceptance rates per move type.
+   posterior number of blocks is right, acceptance rates per move type; at the defaults (`accuracy`)
+   and with the views pooled to 64 px, the default before 2026-12-15 (`accuracy_pooled_64`).
 Writes benchmarks/results/vision.json and prints it.
 """
 from __future__ import annotations
@@ -42,7 +43,9 @@ from ipe.vision import (VisionParams, blur, blur_matrix, block_mask_from_rgb, in
 from ipe.world import offset_sd_for, sample_labelled_tower, sample_tower  # noqa: E402
 
 CAMS = fixed_views(45.0)
-PARAMS = VisionParams()  # the config defaults: 5000 steps, 64 px, blur 2
+PARAMS = VisionParams()  # the config defaults: 5000 steps, the 128-px views at their own size, blur 2
+# The earlier default, kept for comparison: the views pooled to 64 px, hypotheses 0/1 at the pooled centres
+POOLED_64 = VisionParams(resolution=64, pool=2)
 
 
 def iou(a, b):
@@ -86,9 +89,10 @@ class PybulletLikelihood:
         return out
 
 
-def observe(renderer, towers):
-    return np.stack([observation_from_rgb([renderer.render(bx, by, c, 128) for c in CAMS], 64)
-                     for bx, by in towers])
+def observe(renderer, towers, params=None):
+    p = params or PARAMS
+    return np.stack([observation_from_rgb([renderer.render(bx, by, c, p.resolution * p.pool) for c in CAMS],
+                                          p.resolution) for bx, by in towers])
 
 
 def speed(renderer, naive_steps, batch_steps):
@@ -104,7 +108,7 @@ def speed(renderer, naive_steps, batch_steps):
     t = time.perf_counter()
     infer_towers(obs, CAMS, bp, [np.random.default_rng(i) for i in range(64)])
     batch = (time.perf_counter() - t) / 64 * PARAMS.steps / batch_steps
-    # naive: identical sampler and likelihood, TinyRenderer for every proposal (64 px, 3 views)
+    # naive: identical sampler and likelihood, TinyRenderer for every proposal (3 views at the working size)
     like = PybulletLikelihood(renderer, obs[:1], PARAMS)
     X0, n0 = np.zeros((1, PARAMS.max_blocks, 2)), np.array([4])
     t = time.perf_counter()
@@ -120,8 +124,9 @@ def speed(renderer, naive_steps, batch_steps):
             "projected_test_set_1000_scenes_2_cores_seconds": 1000 * batch / 2}
 
 
-def accuracy(renderer, n_scenes, seed=2016):
-    out = {}
+def accuracy(renderer, n_scenes, seed=2016, params=None):
+    params = params or PARAMS
+    out = {"resolution": params.resolution, "pool": params.pool}
     for name, nb in (("test4", 4), ("transfer3", 3), ("transfer5", 5)):
         rng = np.random.default_rng([seed, nb])
         sd = 0.29 if nb == 4 else offset_sd_for(nb)
@@ -129,7 +134,7 @@ def accuracy(renderer, n_scenes, seed=2016):
         errs, right, rates, t = [], 0, [], time.perf_counter()
         for a in range(0, n_scenes, 64):
             chunk = towers[a:a + 64]
-            res = infer_towers(observe(renderer, chunk), CAMS, PARAMS,
+            res = infer_towers(observe(renderer, chunk, params), CAMS, params,
                                [np.random.default_rng([seed, nb, a + i]) for i in range(len(chunk))])
             rates.append(res.acceptance_rates())
             for c, (bx, by) in enumerate(chunk):
@@ -168,13 +173,14 @@ def main():
         print(json.dumps(res["speed"]), flush=True)
         if args.accuracy:
             res["accuracy"] = accuracy(r, args.accuracy)
+            res["accuracy_pooled_64"] = accuracy(r, args.accuracy, params=POOLED_64)
             res["accuracy_measured_at"] = time.strftime("%Y-%m-%d %H:%M:%S")
     res["load_average_at_end"] = os.getloadavg()[0]
     res["measured_at"] = time.strftime("%Y-%m-%d %H:%M:%S")
     from tasks.store import read_json, write_json
     if not args.accuracy and Path(args.out).exists():  # keep an earlier accuracy run, with its date
         old = read_json(Path(args.out))
-        for key in ("accuracy", "accuracy_measured_at"):
+        for key in ("accuracy", "accuracy_pooled_64", "accuracy_measured_at"):
             if key in old:
                 res[key] = old[key]
     write_json(res, Path(args.out))

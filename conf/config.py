@@ -71,7 +71,8 @@ class RenderConf:
     cam_z_sd: float = _f(0.01, "camera height, sd (m)", min=0.0)
     target_sd: float = _f(0.2, "noise (sd, m, per axis) added to the tower centre the camera aims at", min=0.0)
     roll_sd_deg: float = _f(2.0, "camera roll about its line of sight, sd (degrees)", min=0.0)
-    view_step_deg: float = _f(45.0, "angle between the IPE's three fixed viewpoints, degrees", min=0.0, max=120.0)
+    view_step_deg: float = _f(45.0, "angle between the IPE's three fixed viewpoints, degrees", min=0.0, max=120.0,
+                              min_exclusive=True)
     walls: bool = _f(True, "the field's 4 m walls, as in the paper (painted, nearly free)")
     shadows: bool = _f(False, "render shadows (the field is then drawn, not painted: about 8x the rendering time)")
 
@@ -129,10 +130,14 @@ class VisionConf:
     steps: int = _f(5000, "Metropolis-Hastings steps per scene", min=1)
     burn_in: int = _f(1000, "steps discarded before samples are kept", min=0)
     thin: int = _f(50, "keep every thin-th sample after burn-in", min=1)
-    resolution: int = _f(64, "working resolution of the block masks, pixels", min=8, max=512)
-    blur_sigma: float = _f(2.0, "width of the Gaussian blur on observed and rendered masks, pixels", min=0.0)
+    resolution: int = _f(0, "working resolution of the block masks, pixels: 0 = render.view_size, the views' own "
+                            "pixels; a divisor of it pools them (faster, but a 0/1 hypothesis against pooled "
+                            "coverage puts blocks a few cm off, benchmarks/bench_vision.py)", min=0, max=1024)
+    blur_sigma: float = _f(2.0, "width of the Gaussian blur on observed and rendered masks, pixels (the paper's 2 "
+                                "on the observed views)", min=0.0)
     min_blocks: int = _f(2, "fewest blocks a hypothesis may have", min=1)
-    max_blocks: int = _f(6, "most blocks a hypothesis may have", min=1)
+    max_blocks: int = _f(6, "most blocks a hypothesis may have (the fixed views frame towers of up to 6)",
+                         min=1, max=6)
     pixel_sd: float = _f(0.05, "likelihood noise sd on blurred mask values (smaller: sharper posterior)",
                          min=0.0, min_exclusive=True)
     prior_sd: float = _f(0.3, "tower prior: sd (m) of each block's offset from the block below, per axis",

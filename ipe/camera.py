@@ -98,19 +98,42 @@ def tower_centre(block_x, block_y, size: float = 1.0) -> np.ndarray:
     return np.array([np.mean(block_x), np.mean(block_y), n * size / 2])
 
 
+AZIMUTH_RANGE = (0.0, np.pi / 2)  # the stimuli's camera azimuths (theta), radians
+RESTRICTED_DEG = 15.0  # Experiment 3's restricted camera: within this of perpendicular to the deviation
+# Bumped when the restricted camera's rule changes (2: drawn inside AZIMUTH_RANGE, where the CNNs were
+# trained; before, anywhere on the circle, three quarters of those views unlike any training image)
+RESTRICTED_RULE = 2
+
+
+def restricted_azimuths(across: float) -> tuple[float, float]:
+    """The azimuths (lo, hi) of Experiment 3's restricted camera for a deviation along `across`: within
+    RESTRICTED_DEG of perpendicular to it, and inside the stimuli's AZIMUTH_RANGE where that range
+    meets them. Of the two perpendicular azimuths the one nearer the range is used; a direction with
+    neither inside it (a catch trial's) gets the nearer one's full +-RESTRICTED_DEG."""
+    lo_r, hi_r = AZIMUTH_RANGE
+    mid, half = (lo_r + hi_r) / 2, np.radians(RESTRICTED_DEG)
+
+    def off(u):  # signed distance on the circle from the range's middle
+        return (u - mid + np.pi) % (2 * np.pi) - np.pi
+
+    u = min((across + np.pi / 2, across - np.pi / 2), key=lambda a: abs(off(a)))
+    u = mid + off(u)
+    lo, hi = max(u - half, lo_r), min(u + half, hi_r)
+    return (lo, hi) if lo <= hi else (u - half, u + half)
+
+
 def sample_camera(rng, block_x, block_y, dist: CameraDistribution, size: float = 1.0,
                   facing_across: float | None = None, max_tries: int = 100) -> Camera:
     """Draw a camera that sees every block. With `facing_across` (a horizontal direction, radians), the
-    restricted camera of Experiment 3: the line of sight is within 15 degrees of perpendicular to that
-    direction, so a deviation along it is seen side-on."""
+    restricted camera of Experiment 3: a stimulus camera whose line of sight is within 15 degrees of
+    perpendicular to that direction, so a deviation along it is seen side-on (restricted_azimuths)."""
     centre = tower_centre(block_x, block_y, size)
     for _ in range(max_tries):
         r = rng.normal(dist.r_mean, dist.r_sd)
         if facing_across is None:
-            theta = rng.uniform(0.0, np.pi / 2)
+            theta = rng.uniform(*AZIMUTH_RANGE)
         else:
-            side = rng.choice([-1.0, 1.0])
-            theta = (facing_across + side * np.pi / 2 + rng.uniform(-1, 1) * np.radians(15)) % (2 * np.pi)
+            theta = rng.uniform(*restricted_azimuths(facing_across)) % (2 * np.pi)
         z = rng.normal(dist.z_mean, dist.z_sd)
         target = tuple(float(c) for c in centre + rng.normal(0.0, dist.target_sd, size=3))
         cam = Camera(float(r), float(theta), float(z), target, float(rng.normal(0.0, dist.roll_sd_deg)), dist.fov_deg)

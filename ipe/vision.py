@@ -251,7 +251,7 @@ class VisionParams:
     steps: int = 5000
     burn_in: int = 1000
     thin: int = 50
-    resolution: int = 64
+    resolution: int = 128  # the views' own size (pool 1): the hypothesis is rendered as the observation is
     blur_sigma: float = 2.0
     pixel_sd: float = 0.05
     prior_sd: float = 0.3
@@ -259,7 +259,8 @@ class VisionParams:
     max_blocks: int = 6
     anneal_steps: int = 500
     view_size: int | None = None  # the side the input views must have (None: any multiple of resolution)
-    pool: int = 2  # input side / resolution: the hypotheses are sampled where the pooled pixels are centred
+    pool: int = 1  # input side / resolution; > 1: the hypotheses are sampled where the pooled pixels are
+    # centred, a 0/1 mask against the views' pooled coverage, which biases the posterior by a few cm
 
     def prior(self) -> TowerPrior:
         return TowerPrior(self.prior_sd, self.min_blocks, self.max_blocks)

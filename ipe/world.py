@@ -97,14 +97,16 @@ def tower_from_support_offsets(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def sample_boundary_tower(rng, n_blocks: int, instability: float, size: float = 1.0):
     """A stable tower whose visual instability is exactly `instability` (Experiment 3).
 
-    One level, chosen at random, carries the critical offset (length instability/10, random
-    direction); the others get offsets of smaller length, so the maximum is the critical one.
+    One level, chosen at random, carries the critical offset (length instability/10); the others get
+    offsets of smaller length, so the maximum is the critical one. The critical direction is
+    perpendicular to a stimulus camera azimuth (uniform in 0..pi/2, either side), so that Experiment 3's
+    restricted camera, which sees it side-on, is one of the cameras the CNNs were trained with.
     Returns (block_x, block_y, critical_direction_radians)."""
     d = instability / 10.0
     if not 0 < d <= size / 2:
         raise ValueError(f"instability: must be in (0, {5 * size:g}] for a stable tower, got {instability}")
     k = rng.integers(n_blocks - 1)
-    angle = rng.uniform(0.0, 2 * np.pi)
+    angle = (rng.uniform(0.0, np.pi / 2) + rng.choice([-1.0, 1.0]) * np.pi / 2) % (2 * np.pi)
     lengths = d * np.sqrt(rng.uniform(0.0, 0.9, size=n_blocks - 1))  # uniform over a disc inside radius d
     angles = rng.uniform(0.0, 2 * np.pi, size=n_blocks - 1)
     lengths[k], angles[k] = d, angle

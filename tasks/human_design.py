@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from conf import Config, ConfigError
-from ipe.camera import sample_camera
+from ipe.camera import RESTRICTED_RULE, sample_camera
 from ipe.render import TowerRenderer, encode_png
 from ipe.seeding import rng_for
 from ipe.world import visual_instability
@@ -81,7 +81,8 @@ def build_design(cfg: Config) -> Design:
 
 
 def catch_file(cfg: Config, design: Design) -> Path:
-    recipe = {"design": design.digest, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render)}
+    recipe = {"design": design.digest, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render),
+              "restricted_rule": RESTRICTED_RULE}  # an unstable catch is seen with the restricted camera
     digest = store.recipe_digest(recipe)
     return human_dir(cfg) / f"catch-{digest}.parquet"
 

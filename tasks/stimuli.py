@@ -17,7 +17,7 @@ import ray
 from tqdm import tqdm
 
 from conf import Config, ConfigError
-from ipe.camera import CameraDistribution, fixed_views
+from ipe.camera import RESTRICTED_RULE, CameraDistribution, fixed_views
 from ipe.render import RENDERER_VERSION, TowerRenderer, encode_png
 from ipe.scenes import DatasetSpec, experiment_specs, make_scene
 from tasks import store
@@ -55,13 +55,31 @@ def dataset_dir(cfg: Config, name: str) -> Path:
 def towers_recipe(cfg: Config, spec: DatasetSpec) -> dict:
     """What a scene's tower and ground truth depend on (not how it is rendered: the camera has its own
     random stream); the number of scenes is left out, so a set can grow."""
-    return {"schema": SCHEMA_VERSION, "seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
-            "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
+    recipe = {"schema": SCHEMA_VERSION, "seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
+              "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
+    if spec.kind == "boundary":  # its critical directions follow the restricted camera's rule
+        recipe["restricted_rule"] = RESTRICTED_RULE
+    return recipe
 
 
 def pixels_recipe(cfg: Config, spec: DatasetSpec) -> dict:
     """What the pixels of a scene depend on: its tower and the rendering."""
-    return {**towers_recipe(cfg, spec), "renderer": RENDERER_VERSION, "render": dataclasses.asdict(cfg.render)}
+    recipe = {**towers_recipe(cfg, spec), "renderer": RENDERER_VERSION, "render": dataclasses.asdict(cfg.render)}
+    if spec.restricted_camera:
+        recipe["restricted_rule"] = RESTRICTED_RULE
+    return recipe
+
+
+# What the IPE's three fixed views depend on besides the towers (fixed_views: the camera distribution's
+# mean distance and height; the renderer's field): not the stimulus image's size or camera spread.
+VIEW_RENDER_KEYS = ("view_size", "view_step_deg", "cam_r_mean", "cam_z_mean", "walls", "shadows")
+
+
+def views_recipe(cfg: Config, spec: DatasetSpec) -> dict:
+    """What the pixels of a scene's three fixed views depend on (the Bayesian vision's input)."""
+    r = dataclasses.asdict(cfg.render)
+    return {**towers_recipe(cfg, spec), "renderer": RENDERER_VERSION,
+            "views": {k: r[k] for k in VIEW_RENDER_KEYS}}
 
 
 def dataset_digest(cfg: Config, spec: DatasetSpec) -> str:

@@ -50,24 +50,37 @@ SCENES_SCHEMA = pa.schema(
 
 def vision_params(cfg: Config) -> VisionParams:
     v = cfg.vision
-    return VisionParams(steps=v.steps, burn_in=v.burn_in, thin=v.thin, resolution=v.resolution,
+    return VisionParams(steps=v.steps, burn_in=v.burn_in, thin=v.thin, resolution=_resolution(cfg),
                         blur_sigma=v.blur_sigma, pixel_sd=v.pixel_sd, prior_sd=v.prior_sd,
                         min_blocks=v.min_blocks, max_blocks=v.max_blocks, anneal_steps=v.anneal_steps,
                         view_size=cfg.render.view_size, pool=_pool(cfg))
 
 
+def _resolution(cfg: Config) -> int:
+    size, res = cfg.render.view_size, cfg.vision.resolution or cfg.render.view_size
+    if res < 8 or size % res:
+        raise ConfigError(f"vision.resolution ({res}) must divide render.view_size ({size}) and be >= 8 (or 0: "
+                          "the views' own size): the views are averaged over whole pixel blocks")
+    return res
+
+
 def _pool(cfg: Config) -> int:
-    size, res = cfg.render.view_size, cfg.vision.resolution
-    if size % res:
-        raise ConfigError(f"vision.resolution ({res}) must divide render.view_size ({size}): the views are "
-                          "averaged over whole pixel blocks")
-    return size // res
+    return cfg.render.view_size // _resolution(cfg)
 
 
-def check_vision(cfg: Config) -> None:
-    """For parse_cli: the vision's settings, when the flow runs the full IPE (grid.models has ipe)."""
-    if "ipe" in cfg.grid.models:
-        vision_params(cfg)
+def check_vision(cfg: Config, datasets=("test",), full_ipe: bool | None = None) -> None:
+    """For parse_cli: the vision's settings, when the flow runs the full IPE (by default: when
+    grid.models has ipe), and that its block counts admit every tower of `datasets`."""
+    if not ("ipe" in cfg.grid.models if full_ipe is None else full_ipe):
+        return
+    vision_params(cfg)
+    specs = stimuli.dataset_specs(cfg)
+    v = cfg.vision
+    for name in datasets:
+        n = specs[name].n_blocks if name in specs else None
+        if name != "train" and n is not None and not v.min_blocks <= n <= v.max_blocks:
+            raise ConfigError(f"vision.min_blocks, vision.max_blocks: {v.min_blocks} to {v.max_blocks} blocks "
+                              f"cannot infer {name}'s {n}-block towers; choose a range that holds {n}")
 
 
 def vision_cameras(cfg: Config):
@@ -145,12 +158,14 @@ _infer_chunk_task = ray.remote(max_retries=3, num_returns=2)(infer_chunk)
 
 
 def posterior_digest(cfg: Config, name: str) -> str:
-    """What the posterior of set `name` depends on, but not how it was cut into tasks and shards
+    """What the posterior of set `name` depends on: its three fixed views (not the stimulus image, which
+    the vision never reads) and the vision's settings, but not how it was cut into tasks and shards
     (vision.scenes_per_task, stimuli.chunk_size: a chain does not see its chunk-mates, tested). It
     names the full IPE's physics grids, so another chunking of the same posterior reuses them."""
     spec = stimuli.dataset_specs(cfg)[name]
     vision = {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k != "scenes_per_task"}
-    recipe = {"pixels": stimuli.pixels_recipe(cfg, spec), "n_scenes": spec.n_scenes, "vision": vision,
+    vision["resolution"] = _resolution(cfg)  # 0 and the views' size are the same posterior
+    recipe = {"views": stimuli.views_recipe(cfg, spec), "n_scenes": spec.n_scenes, "vision": vision,
               "revision": VISION_REVISION}
     return store.recipe_digest(recipe)
 

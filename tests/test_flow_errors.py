@@ -33,6 +33,15 @@ def run_flow(flow, argv, capsys):
     ("paper", ["cnn.device=gpu"], ["cnn.device: 'gpu'"]),
     ("human_experiment", ["export", "human.datasets=[train]"], ["human.datasets: 'train'"]),
     ("human_experiment", [], ["name a command first: serve or export"]),
+    # Experiments 3 and 4 always run the full IPE and read the data sweep's CNNs: their settings too
+    ("boundary", ["grid.models=[ipe_perfect]", "vision.resolution=50"], ["vision.resolution (50)"]),
+    ("transfer", ["cnn.sizes=[100,5000]"], ["cnn.sizes[1]: 5000 is larger than the training pool"]),
+    ("boundary", ["cnn.device=gpu"], ["cnn.device: 'gpu'"]),
+    # the vision must be able to count the blocks of every set it reads
+    ("transfer", ["vision.max_blocks=4"], ["vision.min_blocks, vision.max_blocks: 2 to 4 blocks", "transfer5"]),
+    ("grid_sweep", ["vision.min_blocks=5"], ["5 to 6 blocks cannot infer test's 4-block towers"]),
+    ("grid_sweep", ["vision.max_blocks=7"], ["vision.max_blocks"]),
+    ("grid_sweep", ["render.view_step_deg=0"], ["render.view_step_deg"]),
 ])
 def test_a_setting_the_flow_cannot_run_stops_it_before_any_work(flow, args, words, tmp_path, ray_session, capsys):
     root = tmp_path / "data"

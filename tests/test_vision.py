@@ -84,7 +84,7 @@ def test_incremental_likelihood_equals_rendering_from_scratch(renderer):
     the from-scratch value for every proposal of a real run, including births and deaths."""
     rng = np.random.default_rng(4)
     towers = [sample_tower(rng, n, 0.3) for n in (2, 3, 4, 5, 6, 4)]
-    like = TowerLikelihood(SilhouetteRenderer(CAMS, 64, 1.0, *pooled_offsets(2)), _observe(renderer, towers),
+    like = TowerLikelihood(SilhouetteRenderer(CAMS, 64, 1.0, *pooled_offsets(2)), _observe(renderer, towers, 64),
                            2.0, 0.05, 6)
     worst, outside = [], []
 
@@ -246,14 +246,17 @@ def test_prior_only_gives_uniform_n_and_prior_offsets():
 FAST = VisionParams(steps=1500, burn_in=600, thin=15, anneal_steps=300)
 
 
-def _observe(renderer, towers):
-    return np.stack([observation_from_rgb([renderer.render(bx, by, c, 128) for c in CAMS], 64)
+def _observe(renderer, towers, resolution=128):
+    """The three 128-px views of each tower (the stimuli's view_size), at the working resolution."""
+    return np.stack([observation_from_rgb([renderer.render(bx, by, c, 128) for c in CAMS], resolution)
                      for bx, by in towers])
 
 
 def test_recovers_known_towers_and_their_block_counts(renderer):
     """4-block test-like towers and 3- and 5-block transfer-like towers: the number of blocks and
-    the positions (posterior mean within 0.1 m for every block) come back from the renders."""
+    the positions (posterior mean within 3 cm for every block, a third of a 64-px pixel) come back
+    from the renders. (With the views pooled to 64 px, a 0/1 hypothesis against pooled coverage put
+    blocks up to 6 cm off, and this test allowed 10.)"""
     rng = np.random.default_rng(2016)
     towers = [sample_labelled_tower(rng, n, offset_sd_for(n), bool(i % 2)) for i, n in enumerate((4, 4, 3, 5))]
     res = infer_towers(_observe(renderer, towers), CAMS, FAST, rngs(len(towers), 5))
@@ -261,9 +264,26 @@ def test_recovers_known_towers_and_their_block_counts(renderer):
         assert posterior_n(res, c) == len(bx), (c, res.n[c])
         m = posterior_mean(res, c, len(bx))
         err = np.hypot(m[:, 0] - bx, m[:, 1] - by)
-        assert err.max() < 0.1, (c, err)
+        assert err.max() < 0.03, (c, err)
     rates = res.acceptance_rates()
     assert np.all(rates[:, :2] > 0.01)  # the refining moves do move
+
+
+def test_the_true_tower_is_the_likelihoods_peak(renderer):
+    """At the views' own resolution a hypothesis is drawn as the observation is: the true tower scores
+    the best possible log-likelihood, 0 (to float32 rounding), so the posterior's mode is the truth,
+    not a few cm beside it."""
+    rng = np.random.default_rng(31)
+    towers = [sample_labelled_tower(rng, n, offset_sd_for(n), bool(i % 2)) for i, n in enumerate((4, 4, 3, 5, 6))]
+    like = TowerLikelihood(SilhouetteRenderer(CAMS, 128), _observe(renderer, towers), 2.0, FAST.pixel_sd, 6)
+    X, n = np.zeros((len(towers), 6, 2)), np.array([len(bx) for bx, _ in towers])
+    for c, (bx, by) in enumerate(towers):
+        X[c, :len(bx), 0], X[c, :len(bx), 1] = bx, by
+    truth = like.full(X, n)
+    assert np.all(truth > -1e-3), truth
+    nudged = X.copy()
+    nudged[:, 1:, 0] += 0.02  # 2 cm off: clearly worse
+    assert np.all(like.full(nudged, n) < -1.0)
 
 
 def test_birth_and_death_find_the_number_of_blocks_from_a_wrong_start(renderer):
@@ -272,8 +292,7 @@ def test_birth_and_death_find_the_number_of_blocks_from_a_wrong_start(renderer):
     rng = np.random.default_rng(8)
     towers = [sample_labelled_tower(rng, 5, offset_sd_for(5), True), sample_labelled_tower(rng, 3, offset_sd_for(3), False)]
     obs = _observe(renderer, towers)
-    like = TowerLikelihood(SilhouetteRenderer(CAMS, 64, 1.0, *pooled_offsets(2)), np.concatenate([obs, obs]),
-                           2.0, FAST.pixel_sd, 6)
+    like = TowerLikelihood(SilhouetteRenderer(CAMS, 128), np.concatenate([obs, obs]), 2.0, FAST.pixel_sd, 6)
     res = run_chains(like, np.zeros((4, 6, 2)), np.array([2, 2, 6, 6]), 2000, rngs(4, 8), PRIOR, Proposals(),
                      burn_in=1000, thin=20, anneal_steps=500)
     assert [posterior_n(res, c) for c in range(4)] == [5, 3, 5, 3]

@@ -30,9 +30,30 @@ def test_chunks_resume_and_give_the_same_posterior(tmp_path, ray_session):
     assert samples3.equals(samples) and scenes3.equals(scenes)
     # so the posterior's name, which keys the full IPE's physics, leaves the chunking out
     assert posterior_digest(other, "test") == posterior_digest(cfg, "test")
-    for arg in ("vision.steps=300", "seed=1", "render.view_size=32"):
+    for arg in ("vision.steps=300", "seed=1", "render.view_size=32", "render.view_step_deg=40",
+                "render.cam_r_mean=12", "vision.resolution=32"):
         assert posterior_digest(config_from_argv([f"data_root={tmp_path}", *ARGS, arg]), "test") != \
             posterior_digest(cfg, "test"), arg
+    # what only the stimulus image depends on (the vision reads the three fixed views), and the default
+    # resolution spelled out, name the same posterior
+    for arg in ("render.image_size=32", "render.fov_deg=30", "render.roll_sd_deg=1", "render.cam_r_sd=0.1",
+                "render.target_sd=0.1", "vision.resolution=64"):
+        assert posterior_digest(config_from_argv([f"data_root={tmp_path}", *ARGS, arg]), "test") == \
+            posterior_digest(cfg, "test"), arg
+
+
+def test_the_views_do_not_depend_on_what_the_posterior_digest_leaves_out(tmp_path):
+    """The other direction of the digest's claim: under those stimulus-only settings the three fixed
+    views come out byte-identical (only the stimulus image changes)."""
+    from tasks.stimuli import VIEW_COLUMNS, dataset_specs, render_scenes
+    cfg = config_from_argv([f"data_root={tmp_path}", *ARGS])
+    other = config_from_argv([f"data_root={tmp_path}", *ARGS, "render.image_size=32", "render.fov_deg=30",
+                              "render.roll_sd_deg=1", "render.cam_r_sd=0.1", "render.target_sd=0.1"])
+    spec = dataset_specs(cfg)["test"]
+    a, b = render_scenes(spec, 0, 3, cfg), render_scenes(spec, 0, 3, other)
+    assert a.column("image_png") != b.column("image_png")
+    for col in VIEW_COLUMNS:
+        assert a.column(col).equals(b.column(col)), col
 
 
 def test_unread_scenes_are_named_once(capsys):

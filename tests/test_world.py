@@ -110,3 +110,27 @@ def test_barely_unstable_towers_fall_by_a_hair():
         assert 0.5 < worst <= 0.6  # just past an edge
         assert (np.abs(v) > 0.5).any(axis=1).sum() == 1  # at one level only
         assert 5.0 < visual_instability(bx, by) < 6.4
+
+
+def test_the_restricted_camera_is_a_training_camera_that_sees_the_deviation_side_on():
+    """Experiment 3's restricted camera: its azimuth lies in the stimuli's range (0..90 degrees, where the
+    CNNs were trained) and its line of sight within 15 degrees of perpendicular to the critical
+    direction, for the boundary sets (whose directions are drawn so) and the barely unstable set (axis
+    directions); a direction with no such azimuth (a catch trial's) still gets a side-on view."""
+    from ipe.camera import AZIMUTH_RANGE, CameraDistribution, restricted_azimuths
+    from ipe.scenes import experiment_specs, make_scene
+    specs = experiment_specs(10, 10, 60, 10)
+    for name in ("boundary_vi1", "boundary_vi4", "boundary_unstable"):
+        for i in range(60):
+            s = make_scene(specs[name], i, 3, CameraDistribution(), 0.29)
+            v = support_offsets(s["block_x"], s["block_y"])
+            k = np.argmax(np.linalg.norm(v, axis=1))
+            critical = np.arctan2(v[k, 1], v[k, 0])
+            if name == "boundary_unstable":  # the edge it hangs past: the offset's nearest axis
+                critical = np.round(critical / (np.pi / 2)) * np.pi / 2
+            theta = s["camera"].theta
+            assert AZIMUTH_RANGE[0] <= theta <= AZIMUTH_RANGE[1], (name, i, theta)
+            assert abs(np.cos(theta - critical)) <= np.sin(np.radians(15)) + 1e-9, (name, i)
+    lo, hi = restricted_azimuths(np.radians(45))  # perpendiculars at 135 and 315 degrees: neither in range
+    assert hi - lo == pytest.approx(np.radians(30))
+    assert min(abs(np.cos(lo + np.radians(15) - np.radians(45))), 1) < 1e-9
