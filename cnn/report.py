@@ -1,4 +1,4 @@
-"""Tables 2 and 3 (CNN rows beside the paper's) and Figure 3 (accuracy vs training size), from summaries.
+"""Tables 2 and 3 (CNN rows beside the paper's) and Figure 4 (accuracy vs training size), from summaries.
 
 `summary` maps (network, train_size) to means over subsets (`test_acc_all`, ..., and `<key>_sd`).
 """
@@ -92,7 +92,7 @@ def to_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figure3(summary, networks, not_run, published) -> bytes:
+def figure4(summary, networks, not_run, published) -> bytes:
     """Test accuracy vs training-set size: mean over subsets with +-1 sd bars, per network; the paper's
     human and IPE(0.1, 40) accuracies as reference lines."""
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)

@@ -1,4 +1,4 @@
-"""Experiment 2 (Figure 3) and the CNN rows of Tables 2 and 3: LeNet and AlexNet (scratch, pretrained)
+"""Experiment 2 (Figure 4) and the CNN rows of Tables 2 and 3: LeNet and AlexNet (scratch, pretrained)
 trained on sampled subsets of the stimulus pool, each training a Ray Train run, tracked in MLflow.
 
 Usage:
@@ -12,7 +12,7 @@ Makes the stimuli it needs (train, test, boundary, transfer sets) if missing. A 
 the same config resumes: finished trainings are reused, unfinished ones restart from their last checkpoint
 (one every cnn.checkpoint_steps SGD steps, at an epoch's end, and after the last epoch). Writes
 DATA_ROOT/reports/data_sweep/<config digest>/ (predictions.parquet, table2_cnn.*, table3_cnn.*,
-figure3.png, summary.json); the MLflow parent run has one child per training (and per network not run,
+figure4.png, summary.json); the MLflow parent run has one child per training (and per network not run,
 with why).
 
 Training, as the paper states: SGD, lr 0.01 (LeNet, fine-tuning) and 0.2 (AlexNet from scratch). Our choices,
@@ -58,7 +58,7 @@ def main(argv=None):
             run.log_artifact(p, "reports")
         run.log_metrics({"sweep_seconds": time.perf_counter() - t0, "n_trainings": len(sweep["records"])})
     print((paths["table2_cnn_md"]).read_text())
-    print(f"reports in {paths['figure3'].parent}; done in {time.perf_counter() - t0:.0f} s; {ui_command(cfg)}")
+    print(f"reports in {paths['figure4'].parent}; done in {time.perf_counter() - t0:.0f} s; {ui_command(cfg)}")
     return sweep, paths
 
 

@@ -397,7 +397,7 @@ def _log_child(cfg, run, meta: dict, settings: dict, reused: bool):
 
 
 def summarize(records: list[dict]) -> dict:
-    """Mean and sd over subsets per (network, size) of every metric."""
+    """Mean and sample sd (ddof 1; 0 for a single subset) over subsets per (network, size) of every metric."""
     groups: dict = {}
     for r in records:
         groups.setdefault((r["network"], r["train_size"]), []).append(r["metrics"])
@@ -406,13 +406,14 @@ def summarize(records: list[dict]) -> dict:
         keys = ms[0].keys()
         out[(net, n)] = {"n_models": len(ms), "n_one_answer": sum(one_answer(m) for m in ms),
                          **{k: float(np.mean([m[k] for m in ms])) for k in keys},
-                         **{f"{k}_sd": float(np.std([m[k] for m in ms])) for k in keys}}
+                         **{f"{k}_sd": float(np.std([m[k] for m in ms], ddof=1)) if len(ms) > 1 else 0.0
+                            for k in keys}}
     return out
 
 
 def write_reports(cfg: Config, sweep: dict, published: dict) -> dict[str, Path]:
     """All predictions in one Parquet file, Tables 2 and 3 (CSV + Markdown) beside the paper's numbers,
-    Figure 3 (PNG) and a JSON summary, under DATA_ROOT/reports/data_sweep/<config digest>/, as every
+    Figure 4 (PNG) and a JSON summary, under DATA_ROOT/reports/data_sweep/<config digest>/, as every
     flow's reports: two configs' sweeps never write into one folder. Returns the paths."""
     from cnn import report
     out = Path(cfg.data_root).resolve() / "reports" / "data_sweep" / cfg.digest()
@@ -428,8 +429,8 @@ def write_reports(cfg: Config, sweep: dict, published: dict) -> dict[str, Path]:
                        ("table3_cnn", report.table3(summary, networks, sweep["not_run"], published))):
         paths[name + "_csv"] = store.write_text(report.to_csv(rows), out / f"{name}.csv")
         paths[name + "_md"] = store.write_text(report.to_markdown(rows), out / f"{name}.md")
-    paths["figure3"] = store.write_bytes(report.figure3(summary, networks, sweep["not_run"], published),
-                                         out / "figure3.png")
+    paths["figure4"] = store.write_bytes(report.figure4(summary, networks, sweep["not_run"], published),
+                                         out / "figure4.png")
     paths["summary"] = store.write_json({"settings": sweep["settings"], "not_run": sweep["not_run"],
                                          "groups": [{"network": k[0], "train_size": k[1], **v}
                                                     for k, v in summary.items()]}, out / "summary.json")

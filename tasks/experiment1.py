@@ -18,7 +18,7 @@ from tasks.grid import cell_accuracy, human_correlation, run_grid
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
 from tasks.responses import human_fall_proportions
 from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
-from tasks.tables import grid_markdown, heatmap_png, published_table1, rows_csv
+from tasks.tables import grid_markdown, heatmap_png, published_table1, published_table1_corr, rows_csv
 from tasks.tracking import FlowRun
 
 DATASET = "test"
@@ -58,7 +58,7 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     timings["vision_s"] = time.perf_counter() - t
     if vision:
         run.log_metrics({f"vision_{k}": v for k, v in vision.items()})
-    published = published_table1()
+    published, published_corr = published_table1(), published_table1_corr()
 
     grids, preds = {}, []
     t = time.perf_counter()
@@ -74,6 +74,8 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
                     r["human_r_moved"] = r_moved.get((r["sigma"], r["phi"]))
             for r in rows:
                 r["paper_acc_all"] = published.get((r["sigma"], r["phi"]))
+                if human is not None:
+                    r["paper_human_r_min"] = published_corr.get((r["sigma"], r["phi"]))
             grids[(model, label)] = rows
             preds.append(pred)
     timings["physics_s"] = time.perf_counter() - t
@@ -99,15 +101,26 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
             "human": str(human_path) if human is not None else None, "folder": folder}
 
 
+def _scene_counts(grids: dict) -> str:
+    """'N test scenes', or per grid when they differ (the full IPE leaves out scenes its vision could not
+    read)."""
+    counts = {f"{m} ({l})": rows[0]["n"] for (m, l), rows in grids.items() if rows}
+    if len(set(counts.values())) == 1:
+        return f"{next(iter(counts.values()))} test scenes"
+    return "test scenes: " + ", ".join(f"{k} {v}" for k, v in counts.items())
+
+
 def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, human_path,
                  vision: dict | None = None) -> dict[str, Path]:
     published = published_table1()
     calibrated = cfg.physics.force_scale
     all_rows = [{"model": m, "force": l, **r} for (m, l), rows in grids.items() for r in rows]
     md = [f"# Experiment 1: the IPE's sigma x phi grid ({cfg.profile} profile)", "",
-          f"{all_rows[0]['n']} test scenes, {cfg.physics.n_runs} noisy simulations per scene and cell. "
+          f"{_scene_counts(grids)}, {cfg.physics.n_runs} noisy simulations per scene and cell. "
           f"Accuracy in %; each cell reads `ours (paper, ours - paper)`. Force: literal = phi in Newtons; "
-          f"calibrated = phi x {calibrated:g} N (physics.force_scale, fitted to Table 1 only by flows/calibrate.py).",
+          f"calibrated = phi x {calibrated:g} N (physics.force_scale, fitted to Table 1 only by flows/calibrate.py)"
+          + (". The full IPE's force also scales with each posterior sample's number of blocks, x n/4 "
+             "(physics.force_per_block; 4 blocks: x 1)." if cfg.physics.force_per_block else "."),
           ""]
     if vision:
         md += [f"Bayesian vision on these {vision['scenes']} scenes: number of blocks right in "
@@ -119,11 +132,13 @@ def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, 
         md.append(grid_markdown(rows, "acc_stable", f"{name}, {label} force: accuracy on stable towers"))
         md.append(grid_markdown(rows, "acc_unstable", f"{name}, {label} force: accuracy on unstable towers"))
         if human_path is not None:
-            # the paper's IPE response for humans is the fraction of blocks that moved (its Figure 4)
+            # the paper's IPE response for humans is the fraction of blocks that moved (its Figure 5); its
+            # Table 1 shades each cell by that correlation's bin
             md.append(grid_markdown(rows, "human_r_moved", f"{name}, {label} force: Pearson r with humans, "
-                                    "IPE response = fraction of blocks moved"))
+                                    "IPE response = fraction of blocks moved (the paper's shading bin beside)",
+                                    digits=2, bound=published_table1_corr()))
             md.append(grid_markdown(rows, "human_r_p_fall", f"{name}, {label} force: Pearson r with humans, "
-                                    "IPE response = p_fall"))
+                                    "IPE response = p_fall", digits=2))
     md.append(f"Human responses: {human_path}" if human_path is not None else
               "Human responses: none configured (human.responses), so no human figures are shown.")
     files = {

@@ -21,7 +21,7 @@ from tasks.tracking import FlowRun
 BOUNDARY_SETS = ("boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4")
 # The columns 3, 4, 5 of Table 3. The paper generates 200 test images of 3 and of 5 blocks and does not
 # say where its 4-block column comes from (its values differ from Table 2's, so perhaps another set);
-# here it is the Experiment 1 test set, so that column equals Table 2's "all".
+# here it is the Experiment 1 test set, so that column equals Table 2's "all" (the report says so).
 TRANSFER_SETS = ("transfer3", "test", "transfer5")
 NETWORK_NAMES = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "AlexNet (P)"}
 
@@ -67,7 +67,9 @@ def _sizes_shown(trained: list[int]) -> list[int]:
     return sorted({max(trained), *([1000] if 1000 in trained else [])}, reverse=True)
 
 
-def _ipe_and_human_rows(cfg: Config, sets, progress: bool) -> tuple[list[dict], pa.Table]:
+def _ipe_and_human_rows(cfg: Config, sets, progress: bool, notes: list[str]) -> tuple[list[dict], pa.Table]:
+    """The IPE's row and (with a response file) the humans' row; appends to `notes` how many scenes each
+    cell rests on."""
     human, _ = human_fall_proportions(cfg)  # first: a missing or bad file stops before any work
     preds = [ipe_predictions(cfg, name, "ipe", progress) for name in sets]
     table = pa.concat_tables(preds)
@@ -81,10 +83,16 @@ def _ipe_and_human_rows(cfg: Config, sets, progress: bool) -> tuple[list[dict], 
     rows = [row]
     if human is not None:
         h = {"model": "Human", "kind": "human"}
+        judged = []
         for name, p in zip(sets, preds):
             acc = human_accuracy(human, stable, p.column("scene_id").to_pylist())
             h[name] = acc["acc_all"] if acc else float("nan")
+            judged.append(f"{name} {acc['n'] if acc else 0}")
         rows.append(h)
+        notes.append("Human: scenes judged per set: " + ", ".join(judged) + " (a set the experiment did not show, "
+                     "human.datasets, has none).")
+    n_ipe = [f"{name} {p.num_rows}" for name, p in zip(sets, preds)]  # one row a scene: the chosen cell
+    notes.append("IPE: scenes per set " + ", ".join(n_ipe) + " (a scene the vision could not read is left out).")
     return rows, table
 
 
@@ -132,7 +140,8 @@ def _log(run: FlowRun, rows, sets, files):
 def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     """Experiment 3: accuracy per visual-instability group (all stable), and the CNNs on unstable
     towers that look stable."""
-    rows, ipe_table = _ipe_and_human_rows(cfg, BOUNDARY_SETS, progress)
+    counts: list[str] = []
+    rows, ipe_table = _ipe_and_human_rows(cfg, BOUNDARY_SETS, progress, counts)
     cnn, missing = cnn_predictions(cfg)
     unstable_rows = []
     if cnn is not None:
@@ -141,7 +150,8 @@ def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
                          if not math.isnan(r["boundary_unstable"])]
     folder = Path(cfg.data_root) / "reports" / "boundary" / cfg.digest()
     labels = [f"VI {s[-1]}" for s in BOUNDARY_SETS]
-    notes = [f"{cfg.stimuli.n_boundary} stable towers per group, restricted camera; accuracy = % judged stable.",
+    notes = [f"{cfg.stimuli.n_boundary} stable towers per group, restricted camera (a stimulus camera within 15 "
+             f"degrees of side-on to the critical offset); accuracy = % judged stable.", *counts,
              "Paper (text): CNN accuracy barely changes across groups (LeNet 93% at VI 4); IPE and humans "
              "judge VI-4 piles as falling, and do better at lower instability."]
     notes += [f"not run: {k}: {v}" for k, v in missing.items()]
@@ -161,7 +171,8 @@ def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
 
 def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     """Experiment 4: Table 3, the 3-, 4- and 5-block test sets."""
-    rows, ipe_table = _ipe_and_human_rows(cfg, TRANSFER_SETS, progress)
+    counts: list[str] = []
+    rows, ipe_table = _ipe_and_human_rows(cfg, TRANSFER_SETS, progress, counts)
     cnn, missing = cnn_predictions(cfg)
     if cnn is not None:
         rows += _cnn_rows(cnn, TRANSFER_SETS, _sizes_shown)
@@ -170,10 +181,15 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
         r["avg"] = float(np.mean(vals)) if not any(math.isnan(v) for v in vals) else float("nan")
     pub = published_results()["table3_transfer"]["rows"]
     folder = Path(cfg.data_root) / "reports" / "transfer" / cfg.digest()
-    notes = [f"{cfg.stimuli.n_transfer} towers per 3- and 5-block set, {cfg.stimuli.n_test} in the 4-block test set; "
-             "CNNs trained on four-block towers only.",
-             "The IPE infers the number of blocks (2 to 6) and its force is phi x force_scale x n/4 "
-             "(physics.force_per_block).", "Nothing here was fitted: only the force scale was, on Table 1."]
+    v = cfg.vision
+    force = ("its force is phi x force_scale x n/4 of each posterior sample (physics.force_per_block, which "
+             "applies in every experiment: 4 blocks get phi x force_scale)" if cfg.physics.force_per_block else
+             "its force is phi x force_scale whatever the count (physics.force_per_block=false)")
+    notes = [f"{cfg.stimuli.n_transfer} towers per 3- and 5-block set; the 4-block column is the Experiment 1 test "
+             f"set ({cfg.stimuli.n_test} towers), so it equals Table 2's 'all'. The paper's 4-block column differs "
+             "from its own Table 2, so it probably used another set. CNNs trained on four-block towers only.",
+             *counts, f"The IPE infers the number of blocks ({v.min_blocks} to {v.max_blocks}); {force}.",
+             "Nothing here was fitted: only the force scale was, on Table 1."]
     notes += [f"not run: {k}: {v}" for k, v in missing.items()]
     if "ipe" in cfg.grid.models:  # how well the vision counted and placed the blocks (its runs are cached)
         from tasks.physics import test_geometry

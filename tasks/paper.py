@@ -17,23 +17,51 @@ from tasks.tracking import FlowRun
 
 def calibration_text(cfg: Config) -> str:
     path = Path(cfg.data_root) / "calibration" / "force_scale.json"
+    literal = ("the literal grids are shown beside the calibrated ones in Experiment 1" if "literal" in cfg.grid.forces
+               else "grid.forces leaves the literal grids out of this run")
     text = (f"Only the force scale was fitted, and only to Table 1 (least squares on its 25 accuracy cells): "
-            f"physics.force_scale = {cfg.physics.force_scale:g} N per unit of phi (the literal reading is 1; the "
-            f"literal grids are shown beside the calibrated ones in Experiment 1). Tables 2 and 3 and every "
-            f"other figure are out-of-sample. ")
-    if path.exists():
-        fit = store.read_json(path)
+            f"physics.force_scale = {cfg.physics.force_scale:g} N per unit of phi (the literal reading is 1; "
+            f"{literal}). Tables 2 and 3 and every other figure are out-of-sample. ")
+    fit = store.read_json(path) if path.exists() else None
+    other = _fit_differs(cfg, fit) if fit else None
+    if fit and not other:
         same = abs(fit["force_scale"] - cfg.physics.force_scale) < 1e-9
         text += (f"The fit in {path} ({fit['n_scenes']} scenes, {fit['n_runs']} runs per cell) gave "
                  f"{fit['force_scale']:.2f} (RMSE {fit['rmse']:.2f} points)"
-                 + ("." if same else f", not the value used here: pass physics.force_scale={fit['force_scale']:.2f}."))
+                 + (", the value used here." if same
+                    else f", not the value used here: pass physics.force_scale={fit['force_scale']:.2f}."))
+    elif fit:
+        text += (f"The value comes from the config (see README, 'Calibration'); the fit in {path} was made with "
+                 f"another configuration ({other}), so it is not cited here.")
     else:
         text += "The value comes from the config (see README, 'Calibration'); rerun flows/calibrate.py to refit."
     return text
 
 
+def _fit_differs(cfg: Config, fit: dict) -> str:
+    """What in the fit's recorded setting differs from this config ('' when nothing does)."""
+    ours = {"profile": cfg.profile, "seed": cfg.seed, "n_scenes": cfg.stimuli.n_test, "n_runs": cfg.physics.n_runs,
+            "sigma": list(cfg.grid.sigma), "phi": list(cfg.grid.phi)}
+    return ", ".join(f"{k} {fit.get(k)!r}, here {v!r}" for k, v in ours.items() if k in fit and fit[k] != v)
+
+
+def _unread(cfg: Config) -> dict[str, int]:
+    """Scenes of each set the Bayesian vision could not read (left out of the full IPE's rows)."""
+    from tasks.experiments34 import BOUNDARY_SETS, TRANSFER_SETS
+    from tasks.vision import run_vision  # cached: reads the stored posteriors
+    out = {}
+    for name in dict.fromkeys(("test", *BOUNDARY_SETS, *TRANSFER_SETS)):
+        if name == "test" and "ipe" not in cfg.grid.models:
+            continue  # Experiment 1 ran no vision; 3 and 4 always do
+        per_scene = run_vision(cfg, name, progress=False)[1]
+        n = sum(s != "ok" for s in per_scene.column("status").to_pylist())
+        if n:
+            out[name] = n
+    return out
+
+
 def check_report(cfg: Config) -> None:
-    """The report's Table 2 and Figure 4 read Experiment 1's grid at the chosen cell under the calibrated
+    """The report's Table 2 and Figure 5 read Experiment 1's grid at the chosen cell under the calibrated
     force: without them their IPE rows would be missing, so that is a config error (before any work)."""
     g = cfg.grid
     if g.chosen_sigma not in g.sigma or g.chosen_phi not in g.phi:
@@ -63,25 +91,37 @@ def run_paper(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
 
     human, human_path = human_fall_proportions(cfg)
     cnn_pred, missing = cnn_predictions(cfg)
-    images = {"table1": exp1["files"]["heatmap_png"].read_bytes(), "figure3": cnn_files["figure3"].read_bytes(),
-              "boundary": exp3["files"]["figure"].read_bytes(), "transfer": exp4["files"]["figure"].read_bytes()}
+    # each figure is a PNG beside report.md (which links it) and embedded in report.html
+    images = {"table1_heatmap.png": exp1["files"]["heatmap_png"].read_bytes(),
+              "figure4_training_size.png": cnn_files["figure4"].read_bytes(),
+              "figure6_boundary.png": exp3["files"]["figure"].read_bytes(),
+              "table3_transfer.png": exp4["files"]["figure"].read_bytes()}
     sections = [
-        ("exp1", "## Experiment 1: predicting falling blocks\n\n![Table 1 heat-maps](table1)\n\n"
+        ("exp1", "## Experiment 1: predicting falling blocks\n\n![Table 1 heat-maps](table1_heatmap.png)\n\n"
          + exp1["files"]["table1_md"].read_text().split("\n", 1)[1]
          + "\n### Table 2: the stable/unstable asymmetry\n\n"
          + table2_rows(cfg, exp1, human, exp1["stable"], cnn_files["table2_cnn_md"].read_text())),
-        ("exp2", "## Experiment 2: limited training data (Figure 3)\n\n![Figure 3](figure3)\n"),
-        ("exp3", "## Experiment 3 (Figure 5)\n\n![Experiment 3](boundary)\n\n"
+        ("exp2", "## Experiment 2: limited training data (Figure 4)\n\n![Figure 4](figure4_training_size.png)\n"),
+        ("exp3", "## Experiment 3 (Figure 6)\n\n![Experiment 3](figure6_boundary.png)\n\n"
          + exp3["files"]["md"].read_text().replace("## ", "### ")),
-        ("exp4", "## Experiment 4 (Table 3)\n\n![Experiment 4](transfer)\n\n"
+        ("exp4", "## Experiment 4 (Table 3)\n\n![Experiment 4](table3_transfer.png)\n\n"
          + exp4["files"]["md"].read_text().replace("## ", "### ")),
     ]
     if human is not None:
-        images["figure4"] = human_scatter(cfg, exp1, cnn_pred, human)
-        sections.append(("human", f"## Figure 4: humans against the models\n\nHuman responses: {human_path}\n\n"
-                                  "![Figure 4](figure4)\n"))
+        scatter = human_scatter(cfg, exp1, cnn_pred, human)
+        body = ("![Figure 5](figure5_humans.png)\n" if scatter else
+                "No model's predictions share a judged scene with the human-response file at the chosen cell, "
+                "so there is nothing to plot.\n")
+        if scatter:
+            images["figure5_humans.png"] = scatter
+        sections.append(("human", f"## Figure 5: humans against the models\n\nHuman responses: {human_path}\n\n"
+                         + body))
     folder = Path(cfg.data_root) / "reports" / "paper" / cfg.digest()
-    lines = limits(cfg, missing, human_path if human is not None else None, sorted({r["train_size"] for r in sweep["records"]}))
+    from tasks.experiments34 import BOUNDARY_SETS, TRANSFER_SETS
+    sets = dict.fromkeys(("test", *BOUNDARY_SETS, *TRANSFER_SETS))
+    unjudged = [n for n in sets if human is not None and not any(k.startswith(f"{n}-") for k in human)]
+    lines = limits(cfg, missing, human_path if human is not None else None,
+                   sorted({r["train_size"] for r in sweep["records"]}), _unread(cfg), unjudged)
     files = write_paper_report(cfg, folder, sections, images, calibration_text(cfg), lines)
     for f in files.values():
         run.log_artifact(f, "report")

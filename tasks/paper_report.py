@@ -14,7 +14,7 @@ import pyarrow as pa
 from conf import Config
 from tasks import store
 from tasks.ipe_eval import human_accuracy
-from tasks.tables import published_results
+from tasks.tables import published_path, published_results
 from tasks.tracking import code_version
 
 PAPER_SIZES = (100, 200, 500, 1000, 2000, 5000, 10000, 20000, 200000)
@@ -35,18 +35,23 @@ def table2_rows(cfg: Config, exp1: dict, human: dict | None, stable: dict, cnn_r
         r = next((r for r in rows if (r["sigma"], r["phi"]) == cell), None)
         if r is None or force != "calibrated":
             continue
-        p = pub["ipe(0.1,40)"]
+        # the paper's row is its chosen cell, (0.1, 40): beside another cell of ours it would mislead
+        p = pub["ipe(0.1,40)"] if cell == (0.1, 40.0) else ["", "", ""]
         name = "IPE" if model == "ipe" else "IPE, perfect perception"
         lines.append(f"| {name} ({cell[0]:g}, {cell[1]:g}) | {r['acc_stable']:.1f} | {r['acc_unstable']:.1f} | "
                      f"{r['acc_all']:.1f} | {p[0]} | {p[1]} | {p[2]} |")
     out = "\n".join(lines) + "\n"
+    if cfg.physics.force_per_block:
+        out += ("\nThe full IPE's force scales with each posterior sample's number of blocks (phi x force_scale x "
+                "n/4, physics.force_per_block), in every experiment: a sample with the true 4 blocks gets phi x "
+                "force_scale.\n")
     if cnn_rows_md:
         out += "\nCNN rows (ours beside the paper's; means over the sampled training sets):\n\n" + cnn_rows_md
     return out
 
 
 def scatter_png(pairs: dict[str, tuple[list, list]]) -> bytes:
-    """Figure 4: human fall proportion (y) against each model's response (x), Pearson r in the corner."""
+    """Figure 5: human fall proportion (y) against each model's response (x), Pearson r in the corner."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -85,20 +90,40 @@ def human_scatter(cfg: Config, exp1: dict, cnn_pred: pa.Table | None, human: dic
     return scatter_png(pairs) if pairs else b""
 
 
-def limits(cfg: Config, missing: dict, human_path, cnn_sizes: list[int]) -> list[str]:
+# What the paper ran, for the settings a profile may cut
+PAPER_SETS = {"n_test": 1000, "n_boundary": 100, "n_transfer": 200}
+PAPER_RUNS, PAPER_VISION_STEPS, PAPER_SUBSETS = 20, 5000, 5
+
+
+def limits(cfg: Config, missing: dict, human_path, cnn_sizes: list[int], unread: dict[str, int] | None = None,
+           unjudged=()) -> list[str]:
+    """Every way this run falls short of the paper's: sizes, runs, steps, missing models, data."""
     out = []
     cut = [s for s in PAPER_SIZES if s not in cnn_sizes]
     if cut:
         out.append(f"Training sizes not run by this profile ({cfg.profile}): {', '.join(f'{s:,}' for s in cut)} "
                    f"(the pool here has {cfg.stimuli.n_train:,} images; the paper profile runs them all).")
-    if cfg.stimuli.n_test < 1000:
-        out.append(f"Test set: {cfg.stimuli.n_test} scenes (paper: 1,000); boundary sets {cfg.stimuli.n_boundary} "
-                   f"(paper: 100); transfer sets {cfg.stimuli.n_transfer} (paper: 200).")
+    st = cfg.stimuli
+    if (st.n_test, st.n_boundary, st.n_transfer) != tuple(PAPER_SETS.values()):
+        out.append(f"Test set: {st.n_test} scenes (paper: 1,000); boundary sets {st.n_boundary} "
+                   f"(paper: 100); transfer sets {st.n_transfer} (paper: 200).")
+    if cfg.physics.n_runs != PAPER_RUNS or cfg.vision.steps != PAPER_VISION_STEPS:
+        out.append(f"IPE: {cfg.physics.n_runs} noisy simulations per scene and cell (paper: 20), "
+                   f"{cfg.vision.steps:,} MH steps per scene (paper: 5,000).")
+    if cfg.cnn.subsets != PAPER_SUBSETS:
+        out.append(f"CNNs: {cfg.cnn.subsets} sampled training set(s) per size (paper profile: 5), "
+                   f"{cfg.cnn.epochs} epochs each.")
+    for name, n in (unread or {}).items():
+        out.append(f"{name}: the Bayesian vision could not read {n} scene(s), left out of the full IPE's rows "
+                   f"(named in the flow's output).")
     for k, v in missing.items():
         out.append(f"{k}: {v}")
     if human_path is None:
         out.append("No human data: no human-response file (human.responses) was found, so no human row, "
                    "correlation or scatter plot is shown. Collect it with flows/human_experiment.py.")
+    elif unjudged:
+        out.append(f"The human-response file judges no scene of {', '.join(unjudged)}, so their human cells are "
+                   f"empty (the experiment showed what human.datasets named).")
     return out
 
 
@@ -126,7 +151,7 @@ def markdown_to_html(md: str, images: dict[str, bytes], title: str) -> str:
                                  for c in r) + "</tr>" for j, r in enumerate(rows)) + "</table>")
             continue
         m = re.fullmatch(r"!\[(.*?)\]\((.+?)\)", line.strip())
-        if m and m.group(2) in images and images[m.group(2)]:
+        if m and images.get(m.group(2)):
             data = base64.b64encode(images[m.group(2)]).decode()
             out.append(f'<p><img alt="{html.escape(m.group(1))}" src="data:image/png;base64,{data}"></p>')
         elif line.startswith("#"):
@@ -155,10 +180,11 @@ def write_paper_report(cfg: Config, folder: Path, sections: list[tuple[str, str]
     cv = code_version()
     head = [f"# Zhang et al. (CogSci 2016), reproduced ({cfg.profile} profile)", "",
             f"Code {cv['git_commit'][:12]} (uncommitted changes: {cv['git_dirty']}), config digest "
-            f"`{cfg.digest()}`, data root `{cfg.data_root}`. Published numbers: zhang2016_results.json.", "",
+            f"`{cfg.digest()}`, data root `{cfg.data_root}`. Published numbers: `{published_path()}`.", "",
             "## What was calibrated, on what", "", calibration, "",
             "## What could not be run here, and why", ""] + [f"- {l}" for l in limits_lines] + [""]
     md = "\n".join(head) + "\n" + "\n".join(f"{body}\n" for _, body in sections)
     title = f"Zhang et al. 2016 reproduced ({cfg.profile})"
-    return {"report_md": store.write_text(md, folder / "report.md"),
+    files = {name: store.write_bytes(png, folder / name) for name, png in images.items() if png}
+    return {**files, "report_md": store.write_text(md, folder / "report.md"),
             "report_html": store.write_text(markdown_to_html(md, images, title), folder / "report.html")}

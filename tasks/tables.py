@@ -16,9 +16,14 @@ ROOT = Path(__file__).resolve().parents[1]
 PUBLISHED = ROOT / "conf" / "zhang2016_results.json"
 
 
+def published_path() -> Path:
+    """The file the paper's numbers are read from: PUBLISHED_RESULTS, else the copy in conf/."""
+    return Path(os.environ.get("PUBLISHED_RESULTS") or PUBLISHED)
+
+
 def published_results() -> dict:
     """The paper's numbers: the file PUBLISHED_RESULTS names, else the copy in conf/."""
-    path = Path(os.environ.get("PUBLISHED_RESULTS") or PUBLISHED)
+    path = published_path()
     if not path.is_file():
         raise FileNotFoundError(f"PUBLISHED_RESULTS: {path} does not exist (unset it to use {PUBLISHED})")
     return json.loads(path.read_text())
@@ -30,13 +35,23 @@ def published_table1() -> dict[tuple[float, float], float]:
             for i, s in enumerate(t["sigma"]) for j, p in enumerate(t["phi"])}
 
 
+def published_table1_corr() -> dict[tuple[float, float], float]:
+    """Table 1's correlation with humans, which the paper gives only as cell shading: each cell's bin
+    lower bound (>= 0.45, 0.54, 0.56, 0.58, 0.60)."""
+    t = published_results()["table1_ipe_grid"]
+    return {(float(s), float(p)): float(t["human_correlation_lower_bound"][i][j])
+            for i, s in enumerate(t["sigma"]) for j, p in enumerate(t["phi"])}
+
+
 def _fmt(v, digits=1) -> str:
     return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
-def grid_markdown(rows: list[dict], key: str, title: str, published: dict | None = None) -> str:
-    """A sigma (rows) x phi (columns) Markdown table of rows[key]; with `published`, each cell reads
-    'ours (paper, difference)'."""
+def grid_markdown(rows: list[dict], key: str, title: str, published: dict | None = None, digits: int = 1,
+                  bound: dict | None = None) -> str:
+    """A sigma (rows) x phi (columns) Markdown table of rows[key] with `digits` decimals; with `published`,
+    each cell reads 'ours (paper, difference)'; with `bound` (the paper's bin lower bounds), 'ours (paper
+    >= bound)'."""
     sigmas = sorted({r["sigma"] for r in rows})
     phis = sorted({r["phi"] for r in rows})
     val = {(r["sigma"], r["phi"]): r.get(key) for r in rows}
@@ -47,9 +62,11 @@ def grid_markdown(rows: list[dict], key: str, title: str, published: dict | None
         for p in phis:
             v = val.get((s, p))
             if published and (s, p) in published and v is not None:
-                cells.append(f"{_fmt(v)} ({published[(s, p)]:.1f}, {v - published[(s, p)]:+.1f})")
+                cells.append(f"{_fmt(v, digits)} ({published[(s, p)]:.1f}, {v - published[(s, p)]:+.1f})")
+            elif bound and (s, p) in bound and v is not None:
+                cells.append(f"{_fmt(v, digits)} (paper >= {bound[(s, p)]:.2f})")
             else:
-                cells.append(_fmt(v))
+                cells.append(_fmt(v, digits))
         out.append(f"| {s:g} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 

@@ -267,7 +267,7 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     assert 100 * ((test.pred_fall != test.stable).mean()) == pytest.approx(lenet.data.metrics["test_acc_all"])
     table2 = paths["table2_cnn_md"].read_text()
     assert "not run" in table2 and "lenet(1000)" in table2
-    assert paths["figure3"].read_bytes()[:4] == b"\x89PNG"
+    assert paths["figure4"].read_bytes()[:4] == b"\x89PNG"
     # a rerun reuses the finished training (no refit) and logs it again under a new parent
     sweep2, _ = data_sweep.main(args)
     assert sweep2["records"][0]["metrics"] == sweep["records"][0]["metrics"]

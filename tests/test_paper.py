@@ -48,13 +48,21 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
     md = out["files"]["report_md"].read_text()
     for heading in ("## What was calibrated, on what", "## What could not be run here, and why",
                     "## Experiment 1", "### Table 2", "## Experiment 2", "## Experiment 3", "## Experiment 4",
-                    "## Figure 4"):
+                    "## Figure 5"):
         assert heading in md, heading
     assert "only to Table 1" in md and "physics.force_scale = 350" in md
     assert "alexnet_pretrained" in md and "cnn.pretrained_weights" in md  # said not run, and why
     assert "(94.2, " in md and "76.5" in md  # the paper's Table 1 and Table 3 numbers beside ours
+    # the (0.1, 40) cell is off the diagonal: sigma and phi swapped would put another published number there
+    cell = re.search(r"\| 0\.1 \| [\d.]+ \([\d.]+, [+-][\d.]+\) \| [\d.]+ \((?P<paper>[\d.]+), ", md)
+    assert cell and cell["paper"] == "70.3", md
+    # the correlations, to 2 decimals, beside the paper's shading bin of the same cell
+    assert re.search(r"\| 0\.1 \| -?\d\.\d\d \(paper >= 0\.58\) \| -?\d\.\d\d \(paper >= 0\.60\) \|", md), md
+    # every figure the Markdown links is a PNG beside it
+    links = re.findall(r"!\[[^]]*\]\(([^)]+)\)", md)
+    assert len(links) == 5 and all((out["folder"] / f).read_bytes()[:4] == b"\x89PNG" for f in links), links
     page = out["files"]["report_html"].read_text()
-    assert page.count("data:image/png;base64,") >= 5  # Table 1, Figure 3, Exp 3, Exp 4, Figure 4
+    assert page.count("data:image/png;base64,") >= 5  # Table 1, Figure 4, Exp 3, Exp 4, Figure 5
     assert not re.search(r"""src=["'](?!data:)""", page)  # nothing fetched from elsewhere
     client = MlflowClient(tracking_uri(config_from_argv([f"data_root={root}", *TINY])))
     exp = client.get_experiment_by_name("paper")
@@ -67,6 +75,9 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
 def test_human_rows_and_correlations_appear_with_a_response_file(with_humans):
     root, out = with_humans
     assert "| Human |" in out["exp4"]["files"]["md"].read_text()
+    # the file judges test and transfer3 only: the report says which sets have no human cells
+    md = out["files"]["report_md"].read_text()
+    assert "judges no scene of boundary_vi1, boundary_vi2, boundary_vi3, boundary_vi4, transfer5" in md
     table1 = out["exp1"]["files"]["table1_md"].read_text()
     assert "Pearson r with humans, IPE response = fraction of blocks moved" in table1
     assert "Pearson r with humans, IPE response = p_fall" in table1
@@ -85,3 +96,23 @@ def test_without_human_data_no_human_number_is_shown(with_humans):
     t = transfer.main([f"data_root={root}", *TINY])
     assert "Human" not in t["files"]["md"].read_text().split("Published")[0]
     assert out["files"]["figure"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_calibration_fit_of_another_config_is_not_cited(tmp_path):
+    """DATA_ROOT/calibration/force_scale.json is one file per data root: a fit made with another profile,
+    seed, test set or grid is named as such, not presented as this config's fit."""
+    import json
+
+    from tasks.paper import calibration_text
+    cfg = config_from_argv([f"data_root={tmp_path}", "grid.forces=[calibrated]"])
+    (tmp_path / "calibration").mkdir()
+    fit = {"force_scale": 461.0, "rmse": 5.0, "n_scenes": cfg.stimuli.n_test, "n_runs": cfg.physics.n_runs,
+           "profile": "laptop", "seed": cfg.seed, "sigma": list(cfg.grid.sigma), "phi": list(cfg.grid.phi)}
+    (tmp_path / "calibration" / "force_scale.json").write_text(json.dumps(fit))
+    text = calibration_text(cfg)
+    assert "gave 461.00 (RMSE 5.00 points), the value used here." in text
+    assert "grid.forces leaves the literal grids out" in text
+    (tmp_path / "calibration" / "force_scale.json").write_text(json.dumps({**fit, "profile": "paper", "n_scenes": 1000}))
+    text = calibration_text(cfg)
+    assert "made with another configuration (profile 'paper', here 'laptop', n_scenes 1000" in text
+    assert "gave" not in text
