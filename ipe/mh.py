@@ -145,8 +145,16 @@ def run_chains(log_likelihood, X0, n0, steps: int, rngs, prior: TowerPrior,
     probs = proposals.type_probs(prior)
     log_probs = np.log(np.where(probs > 0, probs, 1.0))  # only read where the move is possible
     cum = np.cumsum(probs, axis=1)
-    birth_sd = proposals.birth_sd or prior.offset_sd
+    # the last move type possible at each n: rounding can leave cum's last step a hair under 1, and a u
+    # above it must not pick a move of probability 0 (a death at min_blocks)
+    last_move = np.where(probs > 0, np.arange(4), 0).max(axis=1)
+    birth_sd = prior.offset_sd if proposals.birth_sd is None else proposals.birth_sd
     move_sd, above_sd = np.asarray(proposals.move_sd, float), np.asarray(proposals.above_sd, float)
+    if not birth_sd > 0:
+        raise ValueError(f"proposals.birth_sd: must be > 0 (or None: the prior's), got {proposals.birth_sd!r}")
+    if move_sd.shape != above_sd.shape or move_sd.ndim != 1 or not len(move_sd):
+        raise ValueError(f"proposals: move_sd and above_sd must be equally long mixtures of step sizes, got "
+                         f"{proposals.move_sd} and {proposals.above_sd}")
     levels = np.arange(M)[None, :]
     ci = np.arange(C)
 
@@ -166,7 +174,7 @@ def run_chains(log_likelihood, X0, n0, steps: int, rngs, prior: TowerPrior,
     for t in range(steps):
         beta = 0.05 + 0.95 * t / anneal_steps if t < anneal_steps else 1.0
         u, z = draws.next()
-        move = np.minimum((u[:, 0, None] >= cum[n]).sum(1), 3)  # move type per chain
+        move = np.minimum((u[:, 0, None] >= cum[n]).sum(1), last_move[n])  # move type per chain
         k = 1 + np.floor(u[:, 1] * (n - 1)).astype(int)  # a movable block (n >= 2)
         pick = np.minimum((u[:, 2] * len(move_sd)).astype(int), len(move_sd) - 1)
         log_u = np.log(u[:, 3])

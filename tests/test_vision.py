@@ -355,3 +355,39 @@ def test_ray_chunks_match_in_process_and_feed_the_physics(renderer, ray_session)
     assert [sid for sid, _ in again] == [sid for sid, _ in inputs]
     for (_, ours), (_, theirs) in zip(inputs, again):
         assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(ours, theirs))
+
+
+class _Extreme:
+    """A generator whose uniforms are all the largest double below 1 (normals: 0)."""
+
+    def random(self, shape):
+        return np.full(shape, np.nextafter(1.0, 0.0))
+
+    def standard_normal(self, shape):
+        return np.zeros(shape)
+
+
+def test_no_move_of_probability_zero_is_picked_when_rounding_leaves_cum_under_one():
+    """Move types are picked by comparing a uniform with the cumulative type probabilities; for some
+    weights the last step rounds a hair under 1, and the largest uniform then passed it and picked a
+    death at min_blocks (probability 0), which would take n below min_blocks."""
+    prior = TowerPrior(0.3, 2, 6)
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        w = tuple(rng.random(3))
+        if np.cumsum(Proposals(weights=w).type_probs(prior), axis=1)[2, -1] < 1.0:
+            break
+    else:
+        pytest.fail("no weights found whose cumulative probabilities round under 1")
+    res = run_chains(lambda X, n: np.zeros(len(n)), np.zeros((1, 6, 2)), np.array([2]), 5, [_Extreme()], prior,
+                     Proposals(weights=w))
+    assert (res.n >= 2).all() and res.proposed[0, MOVES.index("death")] == 0
+
+
+def test_proposal_settings_are_checked():
+    with pytest.raises(ValueError, match="birth_sd"):
+        run_chains(lambda X, n: np.zeros(len(n)), np.zeros((1, 6, 2)), np.array([3]), 2, rngs(1, 0), PRIOR,
+                   Proposals(birth_sd=0.0))
+    with pytest.raises(ValueError, match="equally long"):
+        run_chains(lambda X, n: np.zeros(len(n)), np.zeros((1, 6, 2)), np.array([3]), 2, rngs(1, 0), PRIOR,
+                   Proposals(move_sd=(0.01, 0.1), above_sd=(0.01,)))
