@@ -16,10 +16,12 @@ it runs in (tested).
 from __future__ import annotations
 
 import dataclasses
+import re
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import ray
 from tqdm import tqdm
@@ -157,43 +159,73 @@ def infer_chunk(scenes: list[dict], params: VisionParams, cams, seed: int, block
 _infer_chunk_task = ray.remote(max_retries=3, num_returns=2)(infer_chunk)
 
 
-def posterior_digest(cfg: Config, name: str) -> str:
-    """What the posterior of set `name` depends on: its three fixed views (not the stimulus image, which
-    the vision never reads) and the vision's settings, but not how it was cut into tasks and shards
-    (vision.scenes_per_task, stimuli.chunk_size: a chain does not see its chunk-mates, tested). It
-    names the full IPE's physics grids, so another chunking of the same posterior reuses them."""
+def _chains_recipe(cfg: Config, name: str) -> dict:
+    """What each scene's chain depends on: its three fixed views (not the stimulus image, which the vision
+    never reads) and the vision's settings, but not how the set was cut into tasks and shards
+    (vision.scenes_per_task, stimuli.chunk_size: a chain does not see its chunk-mates, tested), nor the
+    set's size (scenes are seeded by index)."""
     spec = stimuli.dataset_specs(cfg)[name]
     vision = {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k != "scenes_per_task"}
     vision["resolution"] = _resolution(cfg)  # 0 and the views' size are the same posterior
-    recipe = {"views": stimuli.views_recipe(cfg, spec), "n_scenes": spec.n_scenes, "vision": vision,
-              "revision": VISION_REVISION}
-    return store.recipe_digest(recipe)
+    return {"views": stimuli.views_recipe(cfg, spec), "vision": vision, "revision": VISION_REVISION}
+
+
+def posterior_digest(cfg: Config, name: str) -> str:
+    """The posterior of set `name` as a whole (its chains and its size): it names the full IPE's physics
+    grids, so another chunking of the same posterior reuses them."""
+    return store.recipe_digest({**_chains_recipe(cfg, name), "n_scenes": stimuli.dataset_specs(cfg)[name].n_scenes})
 
 
 def vision_dir(cfg: Config, name: str) -> Path:
-    """Where the posterior of set `name` is stored: named by what it depends on (posterior_digest) and
-    by the chunking its files follow (chunk-<a>-<b>, vision.scenes_per_task scenes each)."""
-    return (Path(cfg.data_root) / "vision" / name
-            / f"{posterior_digest(cfg, name)}-t{cfg.vision.scenes_per_task}")
+    """Where the chains of set `name` are stored, in chunk files chunk-<a>-<b> of scenes a..b-1: named by
+    what a chain depends on only, so a run with another vision.scenes_per_task, or a larger set, reads
+    what is there and infers only the scenes no chunk holds."""
+    return Path(cfg.data_root) / "vision" / name / store.recipe_digest(_chains_recipe(cfg, name))
 
 
 def _chunk_paths(folder: Path, a: int, b: int) -> tuple[Path, Path]:
     return folder / f"chunk-{a:07d}-{b:07d}.samples.parquet", folder / f"chunk-{a:07d}-{b:07d}.scenes.parquet"
 
 
+CHUNK = re.compile(r"^chunk-(\d{7})-(\d{7})\.scenes\.parquet$")
+
+
+def _stored_chunks(folder: Path) -> list[tuple[int, int]]:
+    """The finished chunks (a, b) in the folder: those with a scenes file (written after its samples)."""
+    found = [CHUNK.match(p.name) for p in folder.glob("chunk-*.scenes.parquet")] if folder.is_dir() else []
+    return sorted(((int(m[1]), int(m[2])) for m in found if m), key=lambda ab: (ab[0], -ab[1]))
+
+
+def _plan_chunks(n: int, stored, per_task: int) -> list[tuple[int, int]]:
+    """Chunks of at most per_task scenes over the scenes 0..n-1 that no stored chunk holds."""
+    covered = np.zeros(n, bool)
+    for a, b in stored:
+        covered[a:min(b, n)] = True
+    out, i = [], 0
+    while i < n:
+        if covered[i]:
+            i += 1
+            continue
+        j = i
+        while j < n and not covered[j] and j - i < per_task:
+            j += 1
+        out.append((i, j))
+        i = j
+    return out
+
+
 def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[pa.Table, pa.Table]:
-    """The posterior of every scene of a stimulus dataset: (samples, scenes), computed once.
+    """The posterior of every scene of a stimulus dataset: (samples, scenes), in scene order, computed once.
 
     Chunks of vision.scenes_per_task scenes run as Ray tasks; the driver writes each chunk's pair of
     files as it returns (samples first, then scenes: an existing scenes file marks a whole chunk), so
-    a killed run keeps its finished chunks and a rerun only infers the rest."""
+    a killed run keeps its finished chunks and a rerun only infers the rest. Chunks of any earlier
+    chunking count: each scene is read from the first stored chunk that holds it."""
     folder = vision_dir(cfg, name)
     store.remove_temporaries(folder)
     stimuli.ensure_dataset(cfg, name, progress=False)
     ids = stimuli.read_dataset(cfg, name, columns=["scene_id"]).column(0).to_pylist()
-    per_task = cfg.vision.scenes_per_task
-    ranges = [(a, min(a + per_task, len(ids))) for a in range(0, len(ids), per_task)]
-    missing = [(a, b) for a, b in ranges if not _chunk_paths(folder, a, b)[1].exists()]
+    missing = _plan_chunks(len(ids), _stored_chunks(folder), cfg.vision.scenes_per_task)
     if missing:
         params, cams = vision_params(cfg), vision_cameras(cfg)
         init_ray(cfg.ray)
@@ -213,9 +245,21 @@ def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[
                 store.write_parquet(ray.get(s_ref), samples_path)
                 store.write_parquet(ray.get(done[0]), scenes_path)
                 bar.update(b - a)
-    parts = [_chunk_paths(folder, a, b) for a, b in ranges]
-    return (pa.concat_tables([pq.read_table(p[0], schema=SAMPLES_SCHEMA) for p in parts]),
-            pa.concat_tables([pq.read_table(p[1], schema=SCENES_SCHEMA) for p in parts]))
+    samples, scenes, taken = [], [], np.zeros(len(ids), bool)
+    for a, b in _stored_chunks(folder):  # by start: the assigned ranges come out in scene order
+        mine = [ids[i] for i in range(a, min(b, len(ids))) if not taken[i]]
+        if not mine:
+            continue
+        taken[a:b] = True
+        keep = pa.array(mine)
+        samples_path, scenes_path = _chunk_paths(folder, a, b)
+        s = pq.read_table(samples_path, schema=SAMPLES_SCHEMA)
+        r = pq.read_table(scenes_path, schema=SCENES_SCHEMA)
+        samples.append(s.filter(pc.is_in(s.column("scene_id"), value_set=keep)))
+        scenes.append(r.filter(pc.is_in(r.column("scene_id"), value_set=keep)))
+    if not taken.all():  # a chunk file vanished between the plan and the read (another process cleaning)
+        raise RuntimeError(f"vision {name}: {int((~taken).sum())} scenes have no stored chunk in {folder}")
+    return pa.concat_tables(samples), pa.concat_tables(scenes)
 
 
 _NAMED: set[str] = set()  # the posteriors (posterior_digest) whose unread scenes this process has named

@@ -1,5 +1,6 @@
 """The vision stage on real Ray: chunked, written as chunks return, resumed after a kill."""
 import pyarrow as pa
+import pyarrow.compute as pc
 import pytest
 
 from conf import config_from_argv
@@ -23,13 +24,26 @@ def test_chunks_resume_and_give_the_same_posterior(tmp_path, ray_session):
     assert {p: p.stat().st_mtime_ns for p in kept} == kept  # only the missing chunk ran again
     assert samples2.equals(samples) and scenes2.equals(scenes)
 
-    # another chunk size: another folder, the same posterior (a chain does not see its chunk-mates)
+    # another chunk size (a cluster run, say) reads the same chunks and infers nothing: a chain does not
+    # see its chunk-mates
     other = config_from_argv([f"data_root={tmp_path}", *ARGS, "vision.scenes_per_task=4"])
+    before = {p: p.stat().st_mtime_ns for p in folder.iterdir()}
     samples3, scenes3 = run_vision(other, "test", progress=False)
-    assert vision_dir(other, "test") != folder
+    assert vision_dir(other, "test") == folder and {p: p.stat().st_mtime_ns for p in folder.iterdir()} == before
     assert samples3.equals(samples) and scenes3.equals(scenes)
     # so the posterior's name, which keys the full IPE's physics, leaves the chunking out
     assert posterior_digest(other, "test") == posterior_digest(cfg, "test")
+    # a larger set infers only its new scenes, in chunks of its own size; the old ones are read as they were
+    grown = config_from_argv([f"data_root={tmp_path}", *ARGS, "stimuli.n_test=10", "vision.scenes_per_task=3"])
+    samples4, scenes4 = run_vision(grown, "test", progress=False)
+    assert sorted(p.name for p in folder.glob("chunk-*.scenes.parquet"))[-1] == "chunk-0000009-0000010.scenes.parquet"
+    assert scenes4.slice(0, 6).equals(scenes) and scenes4.num_rows == 10
+    assert samples4.filter(pc.less(samples4.column("scene_id"), "test-000006")).equals(samples)
+    assert posterior_digest(grown, "test") != posterior_digest(cfg, "test")  # another set: other physics cells
+    # ... and the same result as a fresh inference of the larger set in one chunking
+    fresh = config_from_argv([f"data_root={tmp_path / 'fresh'}", *ARGS, "stimuli.n_test=10"])
+    s5, r5 = run_vision(fresh, "test", progress=False)
+    assert s5.equals(samples4) and r5.equals(scenes4)
     for arg in ("vision.steps=300", "seed=1", "render.view_size=32", "render.view_step_deg=40",
                 "render.cam_r_mean=12", "vision.resolution=32"):
         assert posterior_digest(config_from_argv([f"data_root={tmp_path}", *ARGS, arg]), "test") != \
