@@ -24,6 +24,7 @@ Writes DATA_ROOT/calibration/force_scale.json and .md (atomically) and logs an M
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -174,6 +175,10 @@ def main(argv: list[str]) -> int:
         "force_scale": scale, "loss": loss, "rmse": float(np.sqrt(np.mean(resid ** 2))),
         "loss_literal": literal_loss, "n_scenes": len(scenes), "n_runs": cfg.physics.n_runs,
         "profile": cfg.profile, "seed": cfg.seed, "sigma": list(cfg.grid.sigma), "phi": list(cfg.grid.phi),
+        # what else the fitted grid depends on, so a report can tell a fit of other physics from its own
+        "physics": {k: v for k, v in dataclasses.asdict(cfg.physics).items()
+                    if k not in ("force_scale", "scenes_per_task")},
+        "world": dataclasses.asdict(cfg.world),
         "table1": target.tolist(), "grid_literal": f.seen[1.0][1].tolist(), "grid_calibrated": grid.tolist(),
         "residuals": resid.tolist(),
         "cells": [{"sigma": s, "phi": p, "table1": target[i, j], "ours": grid[i, j], "residual": resid[i, j]}

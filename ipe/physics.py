@@ -11,9 +11,10 @@ Speed (benchmarks/bench_physics.py): one pybullet client per process; a fresh wo
 ground, cube shape: ~1.8 ms) once per call of simulate_falls, so that a call's numbers never depend on
 what ran before it (see _World); within a call, bodies removed and recreated per run; and an early stop
 once the outcome is settled: after the force period (or under a force too weak to slide the bottom
-block, see PhysicsParams.holding_force), every block at rest; or, at any time, the top block clearly
-fallen and every block either moved or at rest. These two levers change no fall outcome (measured
-against full runs from a fresh world). The graded response can differ in a few percent of runs, by a
+block, see PhysicsParams.holding_force), every block at rest in a stack that stands by the
+centre-of-mass rule; or, at any time, the top block clearly fallen and every block either moved or at
+rest. These two levers change no fall outcome in the benchmark's runs (against full runs from a fresh
+world; before the stack had to stand, about 1 run in 2,400 tipping slowly from rest was stopped). The graded response can differ in a few percent of runs, by a
 block: one at rest when the run stops may be hit later by a falling one (the benchmark measures it;
 physics.early_stop=false runs every step).
 Maximal coordinates (Bullet's rigid bodies, the model of the paper's ODE) halve the cost of a step;
@@ -32,16 +33,23 @@ import numpy as np
 import pybullet as pb
 
 from ipe.seeding import rng_for
+from ipe.world import is_stable
 
 # A resting tower in Bullet creeps at ~2-3 mm/s (contact jitter), so "at rest" is "every block slower
-# than REST_SPEED (m/s and rad/s) at REST_CHECKS consecutive checks", not "velocities ~0".
+# than REST_SPEED (m/s and rad/s) at REST_CHECKS consecutive checks", not "velocities ~0". Every tower
+# starts at rest, and one past its tipping point starts to tip slowly: at rest counts only for a stack
+# that stands (see _stands).
 REST_SPEED = 1e-2
 REST_CHECKS = 3
-CHECK_EVERY = 2     # steps between early-stop checks (20 ms at the paper's dt)
+CHECK_SECONDS = 0.02  # between early-stop checks (2 steps at the paper's dt), whatever physics.dt is
+UPRIGHT_COS = math.cos(math.radians(2.0))  # a block tilted less than this is lying flat on the one below
+LEVEL_TOLERANCE = 0.05  # m: a block within this of its level's height is still on the block below
 # Bumped whenever a change can alter any simulated number, so stored predictions are not reused across it
 # (2: a fresh world per call of simulate_falls, see _World; 3: runs with identical inputs simulated once,
-# d0b80ee, which changed the sigma = 0 cells after 2 was set and did not bump it).
-REVISION = 3
+# d0b80ee, which changed the sigma = 0 cells after 2 was set and did not bump it; 4: at rest stops a run
+# only for a standing stack, and the checks are timed in seconds: before, a tower tipping slowly from
+# rest could be stopped as standing, about 1 run in 2,400 at the paper's dt, and most at a finer one).
+REVISION = 4
 
 
 @dataclass(frozen=True)
@@ -204,12 +212,13 @@ def run_once(world: _World, start: np.ndarray, angles: np.ndarray, force: float,
 
     rest_checks = 0
     holding = params.holding_force()
+    check_every = max(1, int(round(CHECK_SECONDS / params.dt)))
     for k in range(n_steps):
         if k < n_force and force > 0:
             push(c, bodies[0], k, angles, force, params)
         pb.stepSimulation(physicsClientId=c)
         done = k + 1
-        if not params.early_stop or done % CHECK_EVERY or done >= n_steps:
+        if not params.early_stop or done % check_every or done >= n_steps:
             continue
         decided, quiet = _check(c, bodies, start, top_z0, params, done < n_force and force > holding)
         if decided:
@@ -252,7 +261,7 @@ def _check(c: int, bodies: list[int], start: np.ndarray, top_z0: float, params: 
     numpy's per-call cost was most of a check, and a check every two steps cost as much as a step."""
     z = pb.getBasePositionAndOrientation(bodies[-1], physicsClientId=c)[0][2]
     if not top_z0 - z > 2 * params.fall_threshold:  # not fallen
-        return False, not pushed and all(_at_rest(c, b) for b in bodies)
+        return False, not pushed and all(_at_rest(c, b) for b in bodies) and _stands(c, bodies, params)
     thr2 = params.move_threshold ** 2
     unmoved = []
     for b, (x0, y0, z0) in zip(bodies, start.tolist()):
@@ -262,6 +271,22 @@ def _check(c: int, bodies: list[int], start: np.ndarray, top_z0: float, params: 
     if not unmoved:
         return True, True
     return False, all(_at_rest(c, b) for b in unmoved)
+
+
+def _stands(c: int, bodies: list[int], params: PhysicsParams) -> bool:
+    """The stack as it is now stands by itself: every block flat on the one below at its level's height,
+    and the centre-of-mass rule holds for the current positions. A resting stack that passes it stays
+    (no force, or one that cannot slide the bottom block and has no tipping moment); one that fails it
+    is at rest only on its way to tipping over, which Bullet starts slowly (about 1 cm/s after 0.2 s)."""
+    size, xs, ys = params.block_size, [], []
+    for i, b in enumerate(bodies):
+        (x, y, z), orn = pb.getBasePositionAndOrientation(b, physicsClientId=c)
+        up = pb.getMatrixFromQuaternion(orn)[8]  # the block's z axis, upwards component
+        if up < UPRIGHT_COS or abs(z - (i + 0.5) * size) > LEVEL_TOLERANCE:
+            return False
+        xs.append(x)
+        ys.append(y)
+    return bool(is_stable(np.array(xs), np.array(ys), size))
 
 
 def _at_rest(c: int, body: int) -> bool:

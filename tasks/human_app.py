@@ -21,7 +21,7 @@ from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, Response
 from starlette.routing import Route
 
-from tasks.human_protocol import DuplicateError, ProtocolError, SessionError
+from tasks.human_protocol import ClosedError, DuplicateError, ProtocolError, SessionError
 from tasks.human_store import ResponseStore
 
 WEB = files("tasks") / "human_web"
@@ -99,6 +99,8 @@ def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_
                 return _secure(JSONResponse(await run_in_threadpool(handler, data)))
             except SessionError as e:
                 return _error(403, str(e))
+            except ClosedError as e:
+                return _error(410, str(e))
             except DuplicateError as e:
                 return _error(409, str(e))
             except ProtocolError as e:

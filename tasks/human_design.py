@@ -71,13 +71,18 @@ def build_design(cfg: Config) -> Design:
     groups = make_groups(scene_ids, cfg.human.group_size, cfg.seed)
     plan = catch_plan(len(groups), cfg.human.catch_per_kind)
     catches = tuple(tuple(cid for cid, g, _, _ in plan if g == gi) for gi in range(len(groups)))
+    return Design(tuple(scene_ids), tuple(tuple(g) for g in groups), catches,
+                  {cid: stable for cid, _, _, stable in plan}, *design_digests(cfg))
+
+
+def design_digests(cfg: Config) -> tuple[str, str]:
+    """(digest, legacy digest) of the design: the images shown and the scene ids, not how the stimuli are
+    sharded (stimuli.chunk_size changes no image). Databases made before 2026-12-15 were bound to a
+    digest with the shard layout (the legacy one): still accepted."""
     recipe = {"seed": cfg.seed, "group_size": cfg.human.group_size, "catch_per_kind": cfg.human.catch_per_kind,
               "datasets": {n: pixels_fingerprint(cfg, n) for n in cfg.human.datasets}}
-    # The images shown and the scene ids, not how the stimuli are sharded (stimuli.chunk_size changes no
-    # image). Databases made before were bound to a digest with the shard layout: still accepted.
     legacy = {**recipe, "datasets": {n: dataset_fingerprint(cfg, n) for n in cfg.human.datasets}}
-    return Design(tuple(scene_ids), tuple(tuple(g) for g in groups), catches,
-                  {cid: stable for cid, _, _, stable in plan}, store.recipe_digest(recipe), store.recipe_digest(legacy))
+    return store.recipe_digest(recipe), store.recipe_digest(legacy)
 
 
 def catch_file(cfg: Config, design: Design) -> Path:

@@ -34,6 +34,11 @@ class DuplicateError(ProtocolError):
     """Already done: an answered trial, a finished group, a group this participant did (HTTP 409)."""
 
 
+class ClosedError(ProtocolError):
+    """A session that may not go on: idle past the timeout while others took its group's places (HTTP 410;
+    the page forgets it and goes back to the start, where the id gets another group)."""
+
+
 # ------------------------------------------------------------------ groups and catch trials
 
 def make_groups(scene_ids, group_size: int, seed: int) -> list[list[str]]:

@@ -20,7 +20,8 @@ from pathlib import Path
 from conf import ConfigError
 from ipe.seeding import derive_seed
 from tasks.human_design import Design
-from tasks.human_protocol import (DuplicateError, ProtocolError, SessionError, exclusion_reason, pick_group,
+from tasks.human_protocol import (ClosedError, DuplicateError, ProtocolError, SessionError, exclusion_reason,
+                                  pick_group,
                                   trial_order, validate_answer, validate_participant_id, validate_position,
                                   validate_rt)
 
@@ -97,7 +98,8 @@ class ResponseStore:
             def __exit__(self, exc_type, *_):
                 try:
                     if exc_type:
-                        store.db.execute("ROLLBACK")
+                        if store.db.in_transaction:  # SQLite may have rolled back itself (disk full, I/O)
+                            store.db.execute("ROLLBACK")
                     else:
                         try:
                             store.db.execute("COMMIT")
@@ -145,12 +147,14 @@ class ResponseStore:
         now = time.time() if now is None else now
         token = secrets.token_urlsafe(32)
         with self._tx():
-            mine = self.db.execute("SELECT id, group_index, last_seen FROM sessions WHERE participant_id=? AND "
-                                   "finished IS NULL ORDER BY id DESC LIMIT 1", (pid,)).fetchone()
+            # upper(): ids stored before they were upper-cased (2026-12-15) are the same participant
+            mine = self.db.execute("SELECT id, group_index, last_seen FROM sessions WHERE upper(participant_id)=? "
+                                   "AND finished IS NULL ORDER BY id DESC LIMIT 1", (pid,)).fetchone()
             if mine is not None and self._has_room(*mine, wanted, now):
                 self.db.execute("UPDATE sessions SET token_hash=?, last_seen=? WHERE id=?", (_hash(token), now, mine[0]))
                 return token, self._state(token)
-            taken = {g for (g,) in self.db.execute("SELECT group_index FROM sessions WHERE participant_id=?", (pid,))}
+            taken = {g for (g,) in self.db.execute("SELECT group_index FROM sessions WHERE upper(participant_id)=?",
+                                                   (pid,))}
             done, busy = self._loads(now)
             g = pick_group(done, busy, wanted, taken)
             if g is None:
@@ -199,8 +203,8 @@ class ResponseStore:
             if finished is not None:
                 raise DuplicateError("this group is already finished; answers cannot be changed")
             if wanted is not None and not self._has_room(sid, g, last_seen, wanted, now):
-                raise DuplicateError(f"this session was idle for more than {self.timeout_s / 60:g} minutes and "
-                                     "others have since completed its group: thank you for your time")
+                raise ClosedError(f"this session was idle for more than {self.timeout_s / 60:g} minutes and its "
+                                  "group's places have since been taken by others: thank you for your time")
             position = validate_position(position, n_answered, len(order))
             self.db.execute("INSERT INTO answers VALUES (?, ?, ?, ?, ?, ?)",
                             (sid, position, order[position], answer, rt_ms, now))

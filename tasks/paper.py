@@ -1,6 +1,7 @@
 """flows/paper.py's work: Experiments 1 to 4 in order under one MLflow parent run, then one report."""
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -42,7 +43,13 @@ def _fit_differs(cfg: Config, fit: dict) -> str:
     """What in the fit's recorded setting differs from this config ('' when nothing does)."""
     ours = {"profile": cfg.profile, "seed": cfg.seed, "n_scenes": cfg.stimuli.n_test, "n_runs": cfg.physics.n_runs,
             "sigma": list(cfg.grid.sigma), "phi": list(cfg.grid.phi)}
-    return ", ".join(f"{k} {fit.get(k)!r}, here {v!r}" for k, v in ours.items() if k in fit and fit[k] != v)
+    out = [f"{k} {fit.get(k)!r}, here {v!r}" for k, v in ours.items() if k in fit and fit[k] != v]
+    # the physics and world the fit simulated (recorded since 2026-12-15), key by key
+    for section in ("physics", "world"):
+        here = dataclasses.asdict(getattr(cfg, section))
+        out += [f"{section}.{k} {v!r}, here {here[k]!r}" for k, v in (fit.get(section) or {}).items()
+                if k in here and here[k] != v]
+    return ", ".join(out)
 
 
 def _unread(cfg: Config) -> dict[str, int]:
@@ -50,9 +57,7 @@ def _unread(cfg: Config) -> dict[str, int]:
     from tasks.experiments34 import BOUNDARY_SETS, TRANSFER_SETS
     from tasks.vision import run_vision  # cached: reads the stored posteriors
     out = {}
-    for name in dict.fromkeys(("test", *BOUNDARY_SETS, *TRANSFER_SETS)):
-        if name == "test" and "ipe" not in cfg.grid.models:
-            continue  # Experiment 1 ran no vision; 3 and 4 always do
+    for name in dict.fromkeys(("test", *BOUNDARY_SETS, *TRANSFER_SETS)):  # Experiment 4 reads test too
         per_scene = run_vision(cfg, name, progress=False)[1]
         n = sum(s != "ok" for s in per_scene.column("status").to_pylist())
         if n:

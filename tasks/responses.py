@@ -108,7 +108,8 @@ def _check_same_towers(cfg: Config, path: Path) -> None:
     except (OSError, ValueError, AttributeError):
         raise ConfigError(f"human.responses: {summary} beside it is not the export's JSON summary") from None
     sha = meta.get("responses_sha256")
-    if sha and sha != hashlib.sha256(path.read_bytes()).hexdigest():
+    # of the text with '\n' line ends, as the export hashed it: a copy with '\r\n' is the same file
+    if sha and sha != hashlib.sha256(path.read_bytes().replace(b"\r\n", b"\n")).hexdigest():
         raise ConfigError(f"human.responses: {summary} beside it describes another version of {path.name} (an "
                           f"export that did not finish, or the file was edited): run the export again, or "
                           f"remove the summary to take the file as it is")
@@ -116,5 +117,6 @@ def _check_same_towers(cfg: Config, path: Path) -> None:
     for name, digest in saw.items():
         if name in ours and ours[name] != digest:
             raise ConfigError(f"human.responses: {path} holds judgments of other towers of {name!r}: its "
-                              f"summary names towers {digest}, this config makes {ours[name]} (the seed or "
-                              f"the world settings differ from the experiment's)")
+                              f"summary names towers {digest}, this config makes {ours[name]} (the seed, the "
+                              f"world settings or the set's recipe differ from the experiment's; the boundary sets' "
+                              f"recipe changed on 2026-12-15)")

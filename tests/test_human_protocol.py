@@ -10,7 +10,7 @@ import pytest
 from tasks.human_design import Design
 from tasks.human_export import export_responses, summary_path
 from tasks.responses import read_responses
-from tasks.human_protocol import (DuplicateError, ProtocolError, SessionError, catch_plan, catch_tower,
+from tasks.human_protocol import (ClosedError, DuplicateError, ProtocolError, SessionError, catch_plan, catch_tower,
                                   count_responses, exclusion_reason, is_clear_catch, make_groups, pick_group,
                                   trial_order, validate_answer, validate_participant_id, validate_position,
                                   validate_rt)
@@ -213,7 +213,7 @@ def test_no_group_collects_more_than_it_wants(tmp_path):
     for t in late:
         for pos in range(14):
             rs.answer(t, pos, _right_or_fall(rs, d, t, pos), wanted=3, now=130)
-    with pytest.raises(DuplicateError, match="others have since completed its group"):
+    with pytest.raises(ClosedError, match="places have since been taken by others"):
         rs.answer(tokens[0], 0, "fall", wanted=3, now=140)
     s = export_responses(rs, d, tmp_path / "h.csv", wanted=3)
     assert s["groups"] == [{"group": 0, "valid": 3, "wanted": 3}]
@@ -232,6 +232,20 @@ def test_an_idle_session_may_finish_while_its_group_has_room(tmp_path):
 def _right_or_fall(rs, d, token, pos):
     t = _order(rs, token)[pos]
     return correct(d, t) if t in d.catch_stable else "fall"
+
+
+def test_ids_stored_before_they_were_upper_cased_are_the_same_participant(tmp_path):
+    """Databases made before 2026-12-15 hold ids as given (Prolific's are lower-case hex)."""
+    d = toy_design(ids=IDS[:10])  # one group
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    rs.start("abc", 80)
+    rs.db.execute("UPDATE sessions SET participant_id='abc'")  # as the older code stored it
+    t, st = rs.start("abc", 80)
+    assert st["group"] == 0 and len(rs.sessions()) == 1  # resumed, not a second session
+    for pos in range(14):
+        rs.answer(t, pos, _right_or_fall(rs, d, t, pos))
+    with pytest.raises(DuplicateError, match="no group left"):
+        rs.start("ABC", 80)
 
 
 def test_a_participant_comes_back_to_their_own_session(tmp_path):
@@ -304,3 +318,62 @@ def test_an_acknowledged_answer_survives_a_crash(tmp_path):
     rs = ResponseStore(tmp_path / "r.sqlite", toy_design(), seed=7)
     assert rs.state(token)["next"] == 1
     assert rs.sessions()[0]["answers"] == {0: "stand"}
+
+
+@pytest.mark.parametrize("args, old", [
+    ([], "b78f8609525c22be"),
+    (["seed=5", "stimuli.n_test=10", "stimuli.chunk_size=10", "human.group_size=7"], "a6918c6b35733604")])
+def test_the_legacy_design_digest_is_the_one_older_databases_hold(args, old):
+    """The values computed by the code of 7f11deb (before the digest followed the images): a database it
+    made is recognised, not refused as another design."""
+    from conf import config_from_argv
+    from tasks.human_design import design_digests
+    cfg = config_from_argv(["data_root=/tmp/unused", "human.datasets=[test]", *args])
+    digest, legacy = design_digests(cfg)
+    assert legacy == old and digest != old
+
+
+def _asgi_post(app, path: str, body: dict):
+    """One POST through the real Starlette app, as uvicorn would deliver it (no server, no client lib)."""
+    import asyncio
+    import json
+    data, msgs, sent = json.dumps(body).encode(), [], []
+
+    async def receive():
+        if not sent:
+            sent.append(1)
+            return {"type": "http.request", "body": data, "more_body": False}
+        return {"type": "http.disconnect"}
+
+    async def send(message):
+        msgs.append(message)
+
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+             "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())],
+             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
+    asyncio.run(app(scope, receive, send))
+    status = next(m["status"] for m in msgs if m["type"] == "http.response.start")
+    return status, json.loads(b"".join(m.get("body", b"") for m in msgs if m["type"] == "http.response.body"))
+
+
+def test_an_idle_session_whose_place_was_taken_is_told_it_is_closed(tmp_path):
+    """HTTP 410, which the page answers by going back to the start (a 409 would make it resume the
+    session, which would be refused again at every answer)."""
+    import time
+
+    from tasks.human_app import make_app
+    d = toy_design(ids=IDS[:10])
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7, timeout_s=0.05)
+    app = make_app(rs, {}, 1, "admin-token-xyz")
+    status, a = _asgi_post(app, "/api/start", {"participant_id": "IDLE"})
+    assert status == 200
+    time.sleep(0.1)  # idle past the timeout: its place is free
+    status, b = _asgi_post(app, "/api/start", {"participant_id": "BUSY"})
+    assert status == 200 and b["group"] == a["group"]
+    for pos in range(14):  # BUSY finishes: the group has its one valid response
+        t = _order(rs, b["token"])[pos]
+        assert _asgi_post(app, "/api/answer", {"token": b["token"], "position": pos,
+                                               "answer": correct(d, t) if t in d.catch_stable else "fall"})[0] == 200
+    status, err = _asgi_post(app, "/api/answer", {"token": a["token"], "position": 0, "answer": "fall"})
+    assert status == 410 and "places have since been taken" in err["error"]

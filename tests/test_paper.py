@@ -116,3 +116,6 @@ def test_a_calibration_fit_of_another_config_is_not_cited(tmp_path):
     text = calibration_text(cfg)
     assert "made with another configuration (profile 'paper', here 'laptop', n_scenes 1000" in text
     assert "gave" not in text
+    # other physics: a fit records its physics and world settings (flows/calibrate.py)
+    (tmp_path / "calibration" / "force_scale.json").write_text(json.dumps({**fit, "physics": {"friction": 0.5}}))
+    assert "physics.friction 0.5, here 0.2" in calibration_text(cfg)

@@ -202,3 +202,30 @@ def test_the_early_stop_keeps_every_fall_outcome_of_the_full_run():
         assert 0 < sum(s["falls"][0] for s in slow) < len(towers)  # both outcomes occur
         same = np.mean([f["moved_fraction"][0] == s["moved_fraction"][0] for f, s in zip(fast, slow)])
         assert same >= 0.9, (sigma, phi, same)
+
+
+# A test-set tower at sigma = 0.05 that tips slowly from rest (found by an audit): every block slower
+# than 1 cm/s for its first 80 ms, fallen by the end. The early stop used to call it standing.
+SLOW_TIPPER = ([-0.043255522474936546, -0.5393466936291611, -0.08070751450040904, 0.00913299256189623],
+               [0.08607525448046927, 0.001974913395114422, -0.22540639403126608, -0.017307816506796428])
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.005, 0.001])
+def test_a_tower_tipping_slowly_from_rest_is_not_stopped_as_standing(dt):
+    """At rest counts only for a stack that stands by the centre-of-mass rule, and the checks are timed in
+    seconds: at a finer dt a tower 1 to 10 mm past an edge was stopped as standing in its first ms."""
+    from ipe.world import tower_from_support_offsets
+    p = dataclasses.replace(PARAMS, dt=dt)
+    full = dataclasses.replace(p, early_stop=False)
+    towers = [tuple(np.asarray(a) for a in SLOW_TIPPER)]
+    for e in (0.001, 0.003, 0.01, 0.03):
+        for level in (1, 2):
+            v = np.zeros((3, 2))
+            v[level] = [0.5 + e, 0.0]
+            towers.append(tower_from_support_offsets(v))
+    for i, t in enumerate(towers):
+        fast = simulate_falls([t], 0.0, 0.0, 1, ("tip", i), p)["falls"][0]
+        slow = simulate_falls([t], 0.0, 0.0, 1, ("tip", i), full)["falls"][0]
+        assert fast == slow, (dt, i)
+    if dt == 0.01:  # the case as found: it does fall
+        assert simulate_falls([towers[0]], 0.0, 0.0, 1, ("tip", 0), full)["falls"][0]

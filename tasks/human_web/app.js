@@ -62,6 +62,12 @@
       showTrial();
     } catch (e) {
       message(e.message);
+      if (e.status === 410) { // this session may not go on: back to the start (the id gets another group)
+        sessionStorage.removeItem("token");
+        session = null;
+        busy = false;
+        return show("intro");
+      }
       if (e.status === 409 || e.status === 403) return resume();
       busy = false;
       setButtons(true);
