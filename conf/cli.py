@@ -26,7 +26,11 @@ def help_if_asked(argv: list[str], doc: str) -> None:
     default of the profile given (profile=...), and exit 0."""
     if any(a in ("-h", "--help", "help") for a in argv):
         profile = next((a.split("=", 1)[1] for a in argv if a.startswith("profile=")), "laptop")
-        print((doc or "").strip() + "\n\n" + help_text(profile if profile in ("laptop", "paper") else "laptop"))
+        try:
+            text = help_text(profile)  # a profile that does not exist is an error, not the laptop's defaults
+        except ConfigError as e:
+            _exit(e)
+        print((doc or "").strip() + "\n\n" + text)
         raise SystemExit(0)
 
 

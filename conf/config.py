@@ -165,14 +165,16 @@ class CnnConf:
                            min_exclusive=True)
     lr_finetune: float = _f(0.01, "SGD learning rate, fine-tuning pretrained AlexNet (the paper's)", min=0.0,
                             min_exclusive=True)
-    momentum: float = _f(0.9, "SGD momentum", min=0.0, max=1.0)
-    weight_decay: float = _f(5e-4, "SGD weight decay (L2)", min=0.0)
-    lr_schedule: str = _f("constant", "learning rate after the warmup: constant (the paper's), or a half cosine "
-                          "from the lr to 0 over the training", choices=("constant", "cosine"))
+    momentum: float = _f(0.9, "SGD momentum (ours: the paper states only SGD and its learning rates)", min=0.0,
+                         max=1.0)
+    weight_decay: float = _f(5e-4, "SGD weight decay (L2; ours, the paper states none)", min=0.0)
+    lr_schedule: str = _f("constant", "learning rate after the warmup: constant (the paper states no schedule), "
+                          "or a half cosine from the lr to 0 over the training", choices=("constant", "cosine"))
     warmup_steps: int = _f(500, "linear learning-rate warmup, steps (keeps AlexNet's lr 0.2 from diverging)",
                            min=0)
     clip_norm: float = _f(5.0, "clip the gradient norm to this (0 = off)", min=0.0)
-    augment: bool = _f(True, "random left-right mirroring of training images (stability is mirror-invariant)")
+    augment: bool = _f(True, "random left-right mirroring of training images (stability is mirror-invariant; "
+                         "ours, not the paper's)")
     pretrained_weights: str = _f("", "torchvision-format ImageNet AlexNet state dict (.pth); '' = pretrained "
                                  "rows not run")
     cache_mb: float = _f(1024.0, "a training set whose decoded pixels fit this keeps them between epochs; "
@@ -264,7 +266,18 @@ def _hints(cls) -> dict:
 _SCIENTIFIC = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+")
 
 
+@dataclass(frozen=True)
+class Typed:
+    """A command-line value YAML read as a number, a boolean or a date, with the text as typed: a
+    string-valued key takes the text (`data_root=2016_01`, `human.admin_token=0x1F`, `data_root=on`),
+    any other the value."""
+    value: object
+    raw: str
+
+
 def _check_scalar(key: str, value, typ, meta: dict):
+    if isinstance(value, Typed):
+        value = value.raw if typ is str else value.value
     if typ is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
@@ -351,6 +364,8 @@ def parse_overrides(args: list[str]) -> dict:
             value = yaml.safe_load(raw) if raw != "" else ""
         except yaml.YAMLError as e:
             raise ConfigError(f"{key}: cannot read value {raw!r} ({e.problem})") from None
+        if not isinstance(value, (str, list, dict)) and value is not None:
+            value = Typed(value, raw.strip())  # a text key takes the text as typed (YAML read 2016_01 as 201601)
         node = tree
         *parents, leaf = key.split(".")
         for p in parents:
@@ -381,8 +396,28 @@ def _validate(cfg: Config) -> Config:
     if v.anneal_steps > v.burn_in:
         raise ConfigError(f"vision.anneal_steps ({v.anneal_steps}) must be <= vision.burn_in ({v.burn_in}): "
                           "the tempered steps are not posterior samples")
-    if cfg.physics.force_duration > cfg.physics.duration:
+    ph = cfg.physics
+    if ph.force_duration > ph.duration:
         raise ConfigError("physics.force_duration must be <= physics.duration")
+    for name in ("duration", "force_duration"):  # a run is a whole number of steps, as the paper's 200 of 10 ms
+        steps = getattr(ph, name) / ph.dt
+        if abs(steps - round(steps)) > 1e-6:
+            raise ConfigError(f"physics.{name} ({getattr(ph, name):g} s) must be a whole number of physics.dt "
+                              f"({ph.dt:g} s) steps, got {steps:g}")
+    if ph.dt > 1.0 / ph.force_hz + 1e-12:
+        raise ConfigError(f"physics.dt ({ph.dt:g} s) must be <= 1 / physics.force_hz ({1 / ph.force_hz:g} s): "
+                          "the force's direction is redrawn at most once a step")
+    for axis in ("sigma", "phi"):  # cell files are named by %g of each value: two values, one file
+        values = getattr(cfg.grid, axis)
+        names = [f"{x:g}" for x in values]
+        clash = next((x for x, n in zip(values, names) if names.count(n) > 1), None)
+        if clash is not None:
+            raise ConfigError(f"grid.{axis}: {[x for x, n in zip(values, names) if n == f'{clash:g}']} are the "
+                              f"same cell to 6 significant digits; list values that differ there")
+    for key in ("stimuli.datasets", "cnn.networks", "cnn.sizes"):
+        section, name = key.split(".")
+        if not getattr(getattr(cfg, section), name):
+            raise ConfigError(f"{key}: give at least one value")
     if cfg.stimuli.n_test % 2 or cfg.stimuli.n_transfer % 2:
         raise ConfigError("stimuli.n_test and stimuli.n_transfer must be even (test sets are exactly balanced)")
     if not cfg.grid.sigma or not cfg.grid.phi:
@@ -411,6 +446,7 @@ def config_from_argv(argv: list[str]) -> Config:
     own, and would otherwise write a relative data root somewhere else."""
     tree = parse_overrides(argv)
     profile = tree.pop("profile", "laptop")
+    profile = profile.raw if isinstance(profile, Typed) else profile
     cfg = load_config(str(profile), tree)
     return dataclasses.replace(cfg, data_root=os.path.abspath(os.path.expanduser(cfg.data_root)))
 

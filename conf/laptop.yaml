@@ -13,7 +13,7 @@ grid:
   sigma: [0.0, 0.05, 0.1, 0.15, 0.2]
   phi: [0, 35, 40, 45, 50]
 cnn:                  # Experiment 2 at laptop scale: 10 trainings (+ pretrained AlexNet when weights are given)
-  sizes: [100, 500, 2000]
+  sizes: [100, 1000, 2000]  # 1,000: a size the paper's Tables 2 and 3 report
   subsets: 2
   alexnet_size: 64
   batch_size: 32

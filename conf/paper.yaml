@@ -1,5 +1,8 @@
-# The paper's full scale (Zhang et al., CogSci 2016). The defaults in conf/config.py already are the
-# paper's values; this file names the ones that set the scale, for a Ray cluster with shared storage.
+# The paper's full scale (Zhang et al., CogSci 2016), for a Ray cluster with shared storage: this file
+# names the settings that set the scale. The defaults in conf/config.py hold the paper's stated values
+# (learning rates 0.01 / 0.2 / 0.01, SGD, block world, IPE settings) and choices of ours where it states
+# none: SGD momentum 0.9 and weight decay 5e-4, a linear warmup and gradient clipping (so that AlexNet's
+# 0.2 does not diverge under momentum), left-right mirroring, and here a cosine schedule (README, CNNs).
 stimuli:
   n_test: 1000        # Experiment 1 test set
   n_train: 200000     # training pool for the CNNs

@@ -138,14 +138,15 @@ def concurrency(cfg: Config, gpu: bool) -> int:
 
 
 def train_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
-    """What the trained weights depend on: the spec, the pool, the workers that share the batches and their
-    threads and the device they use (`gpu`, resolved from cnn.device: the same arithmetic gives the same
-    bits), the weights file's content. Names the Ray Train run, so an interrupted training resumes even if
-    the evaluation sets changed meanwhile, and never on another kind of device."""
+    """What the trained weights depend on: the spec, the pool, the workers that share the batches, the
+    device they use (`gpu`, resolved from cnn.device: the same arithmetic gives the same bits) and on a CPU
+    their threads (torch's sums split over them), the weights file's content. Not cnn.cache_mb: a cached or
+    streamed subset gives the same batches (tested). Names the Ray Train run, so an interrupted training
+    resumes even if the evaluation sets changed meanwhile, and never on another kind of device."""
     c = cfg.cnn
     recipe = {"spec": spec.as_params(), "trial": [t.network, t.size, t.subset],
-              "pool": pixels_fingerprint(cfg, "train"), "cache_mb": c.cache_mb, "revision": CNN_REVISION,
-              "workers": [c.num_workers, c.cpus_per_worker, "gpu" if gpu else "cpu"],
+              "pool": pixels_fingerprint(cfg, "train"), "revision": CNN_REVISION,
+              "workers": [c.num_workers, "gpu"] if gpu else [c.num_workers, c.cpus_per_worker, "cpu"],
               "weights": file_digest(c.pretrained_weights) if t.network == "alexnet_pretrained" else ""}
     return store.recipe_digest(recipe, 12)
 

@@ -88,12 +88,50 @@ def check_tracking(cfg: Config) -> None:
         check_writable(key, Path(u.path[1:]))  # sqlite:///rel.db, sqlite:////abs.db
 
 
+def check_cameras(cfg: Config, datasets) -> None:
+    """The camera settings can render the sets: a stimulus camera sees the tallest tower of `datasets`
+    whole (sample_camera gives up after 100 draws, inside a Ray task), the IPE's fixed views see it, and
+    the painted field has every eye inside it (ipe/render.py). A straight stack is the easiest tower;
+    if it cannot be framed, no tower can."""
+    import numpy as np
+
+    from ipe.camera import blocks_in_view, fixed_views, sample_camera
+    from ipe.render import FIELD_HALF
+    from tasks.stimuli import camera_distribution, dataset_specs
+    specs = dataset_specs(cfg)
+    sets = [specs[n] for n in datasets if n in specs]
+    if not sets:
+        return
+    r, size, dist = cfg.render, cfg.world.block_size, camera_distribution(cfg)
+    n = max(s.n_blocks for s in sets)
+    stack = (np.zeros(n), np.zeros(n))
+    try:
+        sample_camera(np.random.default_rng(0), *stack, dist, size)
+    except RuntimeError:
+        raise ConfigError(f"render.fov_deg ({r.fov_deg:g}), render.cam_r_mean ({r.cam_r_mean:g}), render.cam_z_mean "
+                          f"({r.cam_z_mean:g}): no camera of this distribution sees a straight {n}-block tower "
+                          f"whole; widen the field of view or move the camera back") from None
+    if any(s.with_views for s in sets) and not all(blocks_in_view(*stack, v, size)
+                                                    for v in fixed_views(r.view_step_deg, dist)):
+        raise ConfigError(f"render.cam_r_mean ({r.cam_r_mean:g}), render.cam_z_mean ({r.cam_z_mean:g}): the IPE's "
+                          f"fixed views do not see a straight {n}-block tower whole")
+    if not r.shadows:  # the painted field (the default) is drawn from inside it
+        far = r.cam_r_mean + 4 * r.cam_r_sd
+        if far >= FIELD_HALF or r.cam_z_mean - 4 * r.cam_z_sd <= 0:
+            raise ConfigError(f"render.cam_r_mean, render.cam_r_sd, render.cam_z_mean, render.cam_z_sd: cameras "
+                              f"reach {far:g} m out and {r.cam_z_mean - 4 * r.cam_z_sd:g} m up (4 sd), but the "
+                              f"painted field needs every eye inside its {FIELD_HALF:g} m half-width and above "
+                              f"the floor (render.shadows=true draws the field instead)")
+
+
 def preflight(cfg: Config, datasets=(), tracking: bool = True) -> None:
-    """The data root, the stimulus folders of `datasets` (those that exist) against this config, and for
-    a flow that reports (`tracking`) the published results and the MLflow store."""
+    """The data root, the stimulus folders of `datasets` (those that exist) against this config, the
+    camera settings for them, and for a flow that reports (`tracking`) the published results and the
+    MLflow store."""
     from tasks.stimuli import check_stimulus_folders
     check_writable("data_root", Path(cfg.data_root), folder=True)
     check_stimulus_folders(cfg, list(datasets))
+    check_cameras(cfg, list(datasets))
     if tracking:
         check_published()
         check_tracking(cfg)

@@ -151,11 +151,12 @@ def _plan(cfg: Config, names) -> list[tuple[DatasetSpec, dict, list]]:
         digest = dataset_digest(cfg, spec)
         old = folder / "_manifest.json"
         if old.exists():
-            found = store.read_json(old).get("digest")
+            made = store.read_json(old)
+            found = made.get("digest")
             if found != digest:
                 raise StaleDatasetError(
                     f"{folder} holds dataset {name!r} made with another configuration (digest {found}, this config "
-                    f"gives {digest}); choose another data_root= or delete that folder")
+                    f"gives {digest}{_differences(made, cfg)}); choose another data_root= or delete that folder")
         ranges = shard_ranges(spec.n_scenes, cfg.stimuli.chunk_size)
         missing = [(a, b) for a, b in ranges if not (folder / shard_name(a, b)).exists()]
         manifest = {"dataset": name, "digest": digest, "schema_version": SCHEMA_VERSION, "n_scenes": spec.n_scenes,
@@ -164,6 +165,23 @@ def _plan(cfg: Config, names) -> list[tuple[DatasetSpec, dict, list]]:
                                "render": dataclasses.asdict(cfg.render), "chunk_size": cfg.stimuli.chunk_size}}
         plans.append((spec, manifest, missing))
     return plans
+
+
+def _differences(manifest: dict, cfg: Config) -> str:
+    """'; differs: key made -> now, ...' for the recorded settings that differ (a manifest's 'config')."""
+    made = manifest.get("config") or {}
+    now = {"seed": cfg.seed, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render),
+           "chunk_size": cfg.stimuli.chunk_size}
+    out = []
+    for key, value in now.items():
+        if isinstance(value, dict):
+            out += [f"{key}.{k} {made[key][k]!r} -> {v!r}" for k, v in value.items()
+                    if isinstance(made.get(key), dict) and k in made[key] and made[key][k] != v]
+        elif key in made and made[key] != value:
+            out.append(f"{'stimuli.' if key == 'chunk_size' else ''}{key} {made[key]!r} -> {value!r}")
+    if not out and manifest.get("schema_version") != SCHEMA_VERSION:
+        out.append(f"schema_version {manifest.get('schema_version')!r} -> {SCHEMA_VERSION!r}")
+    return f"; differs: {', '.join(out)}" if out else "; the code's recipe changed (renderer or generator version)"
 
 
 def check_stimulus_folders(cfg: Config, names) -> None:

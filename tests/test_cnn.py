@@ -169,6 +169,7 @@ def test_the_epoch_is_the_same_whatever_the_shards_the_cache_or_the_workers(data
     assert len(ref) == 5 and [n for *_, n in ref] == [32, 32, 32, 32, 22]
     for fs, cache_mb in ((files, 0.0), (other, 0.0), (other, 1024.0)):
         got = _batches(stream(fs, cache_mb))
+        assert len(got) == len(ref)  # zip alone would pass a stream that drops batches
         assert all(torch.equal(x, u) and torch.equal(y, v) and n == m for (x, y, n), (u, v, m) in zip(got, ref))
     for world in (2, 3):
         shares = [_batches(stream(other, 0.0, r, world)) for r in range(world)]
@@ -232,8 +233,8 @@ def test_two_ray_train_workers_train_the_one_workers_network(data_root):
     torch.set_num_threads(1)
     plain, _ = fit(spec, TrainStream(make_source(dataset_files(cfg, "train"), subset_indices(1000, 200, cfg.seed, 0)),
                                      32, 32, spec.seed_parts, True))
-    for k, v in plain.state_dict().items():
-        assert torch.allclose(v, rec["weights"][k], rtol=1e-4, atol=1e-6), (k, (v - rec["weights"][k]).abs().max())
+    for k, v in plain.state_dict().items():  # the README's claim: within 1.5e-8 (float32 sums split in two)
+        assert torch.allclose(v, rec["weights"][k], rtol=0, atol=1e-7), (k, (v - rec["weights"][k]).abs().max())
 
 
 # ------------------------------------------------------------------ the sweep flow

@@ -1,3 +1,4 @@
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -99,3 +100,47 @@ def test_a_relative_data_root_is_made_absolute_where_the_flow_starts(tmp_path, m
     monkeypatch.chdir(tmp_path)
     assert config_from_argv(["data_root=runs/a"]).data_root == str(tmp_path / "runs" / "a")
     assert config_from_argv([]).data_root == str(tmp_path / "data")
+
+
+@pytest.mark.parametrize("arg, key, want", [
+    ("data_root=2016_01", "data_root", "2016_01"),  # YAML 1.1 reads 2016_01 as the number 201601
+    ("data_root=007", "data_root", "007"),
+    ("data_root=on", "data_root", "on"),  # a boolean to YAML
+    ("data_root=2026-12-15", "data_root", "2026-12-15"),  # a date to YAML
+    ("human.admin_token=0x1F", "human.admin_token", "0x1F"),
+    ("tracking.experiment=12:30", "tracking.experiment", "12:30"),  # sexagesimal 750 to YAML 1.1
+    ("physics.n_runs=7", "physics.n_runs", 7), ("physics.early_stop=false", "physics.early_stop", False),
+    ("physics.force_scale=1e3", "physics.force_scale", 1000.0)])
+def test_a_text_key_takes_the_text_as_typed(arg, key, want, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    obj = config_from_argv([arg])
+    for part in key.split("."):
+        obj = getattr(obj, part)
+    if key == "data_root":
+        want = str(tmp_path / want)
+    assert obj == want and type(obj) is type(want)
+
+
+def test_a_profile_given_as_a_number_is_named_as_typed():
+    with pytest.raises(ConfigError, match="profile: '1' is not a profile"):
+        config_from_argv(["profile=1"])
+
+
+@pytest.mark.parametrize("arg, words", [
+    ("physics.dt=0.015", "physics.duration (2 s) must be a whole number of physics.dt"),
+    ("physics.dt=0.3", "physics.duration (2 s) must be a whole number"),
+    ("physics.force_hz=200", "physics.dt (0.01 s) must be <= 1 / physics.force_hz"),
+    ("grid.sigma=[0.1,0.1000001]", "grid.sigma: [0.1, 0.1000001] are the same cell"),
+    ("stimuli.datasets=[]", "stimuli.datasets: give at least one value"),
+    ("cnn.sizes=[]", "cnn.sizes: give at least one value"),
+    ("cnn.networks=[]", "cnn.networks: give at least one value")])
+def test_settings_that_would_run_wrong_are_refused(arg, words):
+    with pytest.raises(ConfigError, match=re.escape(words)):
+        config_from_argv([arg])
+
+
+def test_help_for_a_profile_that_does_not_exist_is_an_error(capsys):
+    from conf.cli import help_if_asked
+    with pytest.raises(SystemExit) as stop:
+        help_if_asked(["--help", "profile=bogus"], "usage")
+    assert stop.value.code == 2 and "profile: 'bogus' is not a profile" in capsys.readouterr().err

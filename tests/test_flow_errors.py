@@ -42,6 +42,10 @@ def run_flow(flow, argv, capsys):
     ("grid_sweep", ["vision.min_blocks=5"], ["5 to 6 blocks cannot infer test's 4-block towers"]),
     ("grid_sweep", ["vision.max_blocks=7"], ["vision.max_blocks"]),
     ("grid_sweep", ["render.view_step_deg=0"], ["render.view_step_deg"]),
+    # camera settings that could not render the sets: before, a RuntimeError inside a Ray task
+    ("make_stimuli", ["render.fov_deg=10"], ["render.fov_deg (10)", "straight 5-block tower"]),
+    ("make_stimuli", ["render.cam_z_mean=0"], ["render.cam_z_mean", "painted field"]),
+    ("grid_sweep", ["render.cam_r_mean=16"], ["render.cam_r_mean", "15 m half-width"]),
 ])
 def test_a_setting_the_flow_cannot_run_stops_it_before_any_work(flow, args, words, tmp_path, ray_session, capsys):
     root = tmp_path / "data"
@@ -86,6 +90,18 @@ def _stale_test_folder(root: Path) -> None:
     _file(root / "stimuli" / "test" / "_manifest.json", '{"digest": "made-by-another-config"}')
 
 
+def _laptop_test_folder(root: Path) -> None:
+    """The manifest a laptop-profile make_stimuli writes (its shards of 250): what profile=paper meets."""
+    import dataclasses
+    import json
+
+    from conf import config_from_argv
+    cfg = config_from_argv([f"data_root={root}"])
+    made = {"digest": "laptop", "config": {"seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
+                                           "render": dataclasses.asdict(cfg.render), "chunk_size": 250}}
+    _file(root / "stimuli" / "test" / "_manifest.json", json.dumps(made))
+
+
 def _foreign_responses(root: Path) -> str:
     return str(_file(root.parent / "humans.csv", "scene_id,n_responses,n_fall\nfoo-1,10,3\nfoo-2,10,7\n"))
 
@@ -97,6 +113,8 @@ def _foreign_responses(root: Path) -> str:
     # a folder another configuration made: refused before Ray, not a traceback once running
     ("grid_sweep", _stale_test_folder, [], ["stimuli", "made with another configuration", "data_root="]),
     ("make_stimuli", _stale_test_folder, ["stimuli.datasets=[test]"], ["made with another configuration"]),
+    ("make_stimuli", _laptop_test_folder, ["stimuli.datasets=[test]", "profile=paper"],
+     ["made with another configuration", "differs: stimuli.chunk_size 250 -> 1000"]),
     # an MLflow server nobody answers (MLflow alone retries it for minutes)
     ("grid_sweep", None, ["tracking.uri=http://127.0.0.1:1"], ["tracking.uri=http://127.0.0.1:1: no MLflow server"]),
     ("data_sweep", None, ["tracking.uri=http://127.0.0.1:1"], ["tracking.uri=http://127.0.0.1:1"]),
