@@ -21,9 +21,8 @@ from conf import ConfigError
 from ipe.seeding import derive_seed
 from tasks.human_design import Design
 from tasks.human_protocol import (ClosedError, DuplicateError, ProtocolError, SessionError, exclusion_reason,
-                                  pick_group,
-                                  trial_order, validate_answer, validate_participant_id, validate_position,
-                                  validate_rt)
+                                  pick_group, trial_order, validate_answer, validate_participant_id,
+                                  validate_position, validate_rt)
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
