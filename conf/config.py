@@ -408,23 +408,22 @@ def _validate(cfg: Config) -> Config:
         raise ConfigError(f"physics.dt ({ph.dt:g} s) must be <= 1 / physics.force_hz ({1 / ph.force_hz:g} s): "
                           "the force's direction is redrawn at most once a step")
     for axis in ("sigma", "phi"):  # cell files are named by %g of each value: two values, one file
-        values = getattr(cfg.grid, axis)
-        names = [f"{x:g}" for x in values]
-        clash = next((x for x, n in zip(values, names) if names.count(n) > 1), None)
-        if clash is not None:
-            raise ConfigError(f"grid.{axis}: {[x for x, n in zip(values, names) if n == f'{clash:g}']} are the "
-                              f"same cell to 6 significant digits; list values that differ there")
-    for key in ("stimuli.datasets", "cnn.networks", "cnn.sizes"):
-        section, name = key.split(".")
+        by_name: dict[str, list] = {}
+        for x in getattr(cfg.grid, axis):
+            by_name.setdefault(f"{x:g}", []).append(x)
+        clash = next((xs for xs in by_name.values() if len(xs) > 1), None)
+        if clash:
+            raise ConfigError(f"grid.{axis}: {clash} are the same cell to 6 significant digits; list values "
+                              "that differ there")
+    for section, name in (("grid", "sigma"), ("grid", "phi"), ("grid", "models"), ("grid", "forces"),
+                          ("stimuli", "datasets"), ("cnn", "networks"), ("cnn", "sizes")):
         if not getattr(getattr(cfg, section), name):
-            raise ConfigError(f"{key}: give at least one value")
+            f = next(f for f in dataclasses.fields(getattr(cfg, section)) if f.name == name)
+            choices = f.metadata.get("choices")
+            raise ConfigError(f"{section}.{name}: give at least one value"
+                              + (f" (choose from {', '.join(choices)})" if choices else ""))
     if cfg.stimuli.n_test % 2 or cfg.stimuli.n_transfer % 2:
         raise ConfigError("stimuli.n_test and stimuli.n_transfer must be even (test sets are exactly balanced)")
-    if not cfg.grid.sigma or not cfg.grid.phi:
-        raise ConfigError("grid.sigma and grid.phi need at least one value each")
-    if not cfg.grid.models or not cfg.grid.forces:
-        raise ConfigError("grid.models (ipe, ipe_perfect) and grid.forces (literal, calibrated) need at least one "
-                          "value each")
     return cfg
 
 

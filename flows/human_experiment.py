@@ -10,9 +10,9 @@ The test images (human.datasets: by default every set the paper's participants j
 random (seeded) into groups of human.group_size with 2 + 2 easy catch trials each; each participant
 judges one group. Every answer is committed to DATA_ROOT/human/responses.sqlite before it is
 acknowledged. The admin page (progress per group) is at /admin?token=..., printed at startup. Send
-participants to /?workerId=ID (or ?PROLIFIC_PID=ID) and they get a completion code at the end. `export` writes the human-response CSV
-(scene_id,n_responses,n_fall; valid participants only) and a .summary.json of exclusions; format in
-docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
+participants to /?workerId=ID (or ?PROLIFIC_PID=ID) and they get a completion code at the end.
+`export` writes the human-response CSV (scene_id,n_responses,n_fall; valid participants only) and a
+.summary.json of exclusions; format in docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
 """
 import secrets
 import sys

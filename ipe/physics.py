@@ -14,7 +14,8 @@ once the outcome is settled: after the force period (or under a force too weak t
 block, see PhysicsParams.holding_force), every block at rest in a stack that stands by the
 centre-of-mass rule; or, at any time, the top block clearly fallen and every block either moved or at
 rest. These two levers change no fall outcome in the benchmark's runs (against full runs from a fresh
-world; before the stack had to stand, about 1 run in 2,400 tipping slowly from rest was stopped). The graded response can differ in a few percent of runs, by a
+world; before the stack had to stand, about 1 run in 2,400 tipping slowly from rest was stopped).
+The graded response can differ in a few percent of runs, by a
 block: one at rest when the run stops may be hit later by a falling one (the benchmark measures it;
 physics.early_stop=false runs every step).
 Maximal coordinates (Bullet's rigid bodies, the model of the paper's ODE) halve the cost of a step;

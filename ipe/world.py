@@ -9,6 +9,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from ipe.camera import AZIMUTH_RANGE
+
 PAPER_OFFSET_SD4 = 0.29  # the paper's sd for four blocks
 
 
@@ -106,7 +108,7 @@ def sample_boundary_tower(rng, n_blocks: int, instability: float, size: float = 
     if not 0 < d <= size / 2:
         raise ValueError(f"instability: must be in (0, {5 * size:g}] for a stable tower, got {instability}")
     k = rng.integers(n_blocks - 1)
-    angle = (rng.uniform(0.0, np.pi / 2) + rng.choice([-1.0, 1.0]) * np.pi / 2) % (2 * np.pi)
+    angle = (rng.uniform(*AZIMUTH_RANGE) + rng.choice([-1.0, 1.0]) * np.pi / 2) % (2 * np.pi)
     lengths = d * np.sqrt(rng.uniform(0.0, 0.9, size=n_blocks - 1))  # uniform over a disc inside radius d
     angles = rng.uniform(0.0, 2 * np.pi, size=n_blocks - 1)
     lengths[k], angles[k] = d, angle

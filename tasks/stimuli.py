@@ -161,19 +161,22 @@ def _plan(cfg: Config, names) -> list[tuple[DatasetSpec, dict, list]]:
         missing = [(a, b) for a, b in ranges if not (folder / shard_name(a, b)).exists()]
         manifest = {"dataset": name, "digest": digest, "schema_version": SCHEMA_VERSION, "n_scenes": spec.n_scenes,
                     "spec": dataclasses.asdict(spec), "shards": [shard_name(a, b) for a, b in ranges],
-                    "config": {"seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
-                               "render": dataclasses.asdict(cfg.render), "chunk_size": cfg.stimuli.chunk_size}}
+                    "config": _manifest_config(cfg)}
         plans.append((spec, manifest, missing))
     return plans
+
+
+def _manifest_config(cfg: Config) -> dict:
+    """The settings a dataset folder's manifest records (its 'config')."""
+    return {"seed": cfg.seed, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render),
+            "chunk_size": cfg.stimuli.chunk_size}
 
 
 def _differences(manifest: dict, cfg: Config) -> str:
     """'; differs: key made -> now, ...' for the recorded settings that differ (a manifest's 'config')."""
     made = manifest.get("config") or {}
-    now = {"seed": cfg.seed, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render),
-           "chunk_size": cfg.stimuli.chunk_size}
     out = []
-    for key, value in now.items():
+    for key, value in _manifest_config(cfg).items():
         if isinstance(value, dict):
             out += [f"{key}.{k} {made[key][k]!r} -> {v!r}" for k, v in value.items()
                     if isinstance(made.get(key), dict) and k in made[key] and made[key][k] != v]

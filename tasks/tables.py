@@ -29,18 +29,20 @@ def published_results() -> dict:
     return json.loads(path.read_text())
 
 
-def published_table1() -> dict[tuple[float, float], float]:
+def _table1(key: str) -> dict[tuple[float, float], float]:
+    """(sigma, phi) -> the published Table 1's `key` grid."""
     t = published_results()["table1_ipe_grid"]
-    return {(float(s), float(p)): float(t["accuracy"][i][j])
-            for i, s in enumerate(t["sigma"]) for j, p in enumerate(t["phi"])}
+    return {(float(s), float(p)): float(t[key][i][j]) for i, s in enumerate(t["sigma"]) for j, p in enumerate(t["phi"])}
+
+
+def published_table1() -> dict[tuple[float, float], float]:
+    return _table1("accuracy")
 
 
 def published_table1_corr() -> dict[tuple[float, float], float]:
     """Table 1's correlation with humans, which the paper gives only as cell shading: each cell's bin
     lower bound (>= 0.45, 0.54, 0.56, 0.58, 0.60)."""
-    t = published_results()["table1_ipe_grid"]
-    return {(float(s), float(p)): float(t["human_correlation_lower_bound"][i][j])
-            for i, s in enumerate(t["sigma"]) for j, p in enumerate(t["phi"])}
+    return _table1("human_correlation_lower_bound")
 
 
 def _fmt(v, digits=1) -> str:
