@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shlex
 import signal
 import subprocess
 import threading
@@ -24,21 +25,24 @@ MAX_PARAM = 6000  # MLflow's limit on a param value's length
 
 def tracking_uri(cfg: Config) -> str:
     """The store: tracking.uri, else MLFLOW_TRACKING_URI, else SQLite under the data root. A relative
-    SQLite path is made absolute, so the printed UI command works from any folder."""
+    SQLite path or file-store folder is made absolute, so the printed UI command works from any folder."""
     uri = cfg.tracking.uri or os.environ.get("MLFLOW_TRACKING_URI", "")
     if not uri:
         return f"sqlite:///{(Path(cfg.data_root) / 'mlflow.db').resolve()}"
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
         return f"sqlite:///{Path(uri[len('sqlite:///'):]).resolve()}"
+    if ":" not in uri:  # a plain folder: MLflow's file store
+        return str(Path(uri).resolve())
     return uri
 
 
 def ui_command(cfg: Config) -> str:
-    """The command that opens the MLflow UI on this store: a browser on a server's URL, else `mlflow ui`."""
+    """The command that opens the MLflow UI on this store: a browser on a server's URL, else `mlflow ui`;
+    quoted for the shell (a data root may hold spaces)."""
     uri = tracking_uri(cfg)
     if uri.startswith(("http://", "https://")):
-        return f"python -m webbrowser {uri}"
-    return f"mlflow ui --backend-store-uri {uri}"
+        return f"python -m webbrowser {shlex.quote(uri)}"
+    return f"mlflow ui --backend-store-uri {shlex.quote(uri)}"
 
 
 def code_version() -> dict:
@@ -49,15 +53,15 @@ def code_version() -> dict:
         return {"git_commit": os.environ["PHYSCENE_GIT_COMMIT"],
                 "git_dirty": os.environ.get("PHYSCENE_GIT_DIRTY", "unknown")}
 
-    def git(*args):
+    def git(*args):  # None when git fails: a failed `git status` must not read as a clean tree
         try:
-            return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+            done = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10)
         except (OSError, subprocess.SubprocessError):
-            return ""
-    commit = git("rev-parse", "HEAD")
-    if not commit:
-        return {"git_commit": "unknown", "git_dirty": "unknown"}
-    return {"git_commit": commit, "git_dirty": str(bool(git("status", "--porcelain"))).lower()}
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+    commit, status = git("rev-parse", "HEAD"), git("status", "--porcelain")
+    return {"git_commit": commit or "unknown",
+            "git_dirty": "unknown" if not commit or status is None else str(bool(status)).lower()}
 
 
 def responses_digest(cfg: Config) -> str:
@@ -95,9 +99,27 @@ class FlowRun:
     """The parent run of one flow invocation. Use as a context manager; it ends FINISHED or FAILED."""
 
     def __init__(self, cfg: Config, flow: str, tags: dict | None = None):
-        self.cfg, self.flow = cfg, flow
+        self.cfg, self.flow, self._extra_tags = cfg, flow, tags or {}
         self.client = MlflowClient(tracking_uri(cfg))
-        name = cfg.tracking.experiment or flow
+        self._signal = None
+
+    def __enter__(self):
+        # SIGTERM's handler first, then the run: a signal between the two would leave the run RUNNING
+        self._handled = threading.current_thread() is threading.main_thread()  # signals reach it only
+        if self._handled:
+            def stop(signum, frame):
+                self._signal = signum  # Ray turns an exception raised inside ray.wait/get into SystemExit(1)
+                raise Terminated(128 + signum)
+            self._sigterm = signal.signal(signal.SIGTERM, stop)
+        try:
+            self._create_run()
+        except BaseException:
+            self._restore()
+            raise
+        return self
+
+    def _create_run(self):
+        cfg, name = self.cfg, self.cfg.tracking.experiment or self.flow
         exp = self.client.get_experiment_by_name(name)
         if exp is None:
             artifacts = None
@@ -106,26 +128,25 @@ class FlowRun:
             self.experiment_id = self.client.create_experiment(name, artifact_location=artifacts)
         else:
             self.experiment_id = exp.experiment_id
-        self.tags = {"flow": flow, "profile": cfg.profile, "config_digest": cfg.digest(),
+        self.tags = {"flow": self.flow, "profile": cfg.profile, "config_digest": cfg.digest(),
                      "human_responses_digest": responses_digest(cfg),
-                     "trigger": "scheduled" if cfg.tracking.scheduled else "manual", **code_version(), **(tags or {})}
-        run = self.client.create_run(self.experiment_id, run_name=f"{flow}-{cfg.profile}", tags=self.tags)
+                     "trigger": "scheduled" if cfg.tracking.scheduled else "manual", **code_version(),
+                     **self._extra_tags}
+        run = self.client.create_run(self.experiment_id, run_name=f"{self.flow}-{cfg.profile}", tags=self.tags)
         self.run_id = run.info.run_id
         self.client.log_batch(self.run_id, params=_params(cfg.to_dict()))
 
-    def __enter__(self):
-        self._handled = threading.current_thread() is threading.main_thread()  # signals reach it only
-        if self._handled:
-            def stop(signum, frame):
-                raise Terminated(128 + signum)
-            self._sigterm = signal.signal(signal.SIGTERM, stop)
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
+    def _restore(self):
         if self._handled:  # None: a handler not set from Python, which cannot be put back; the default then
             signal.signal(signal.SIGTERM, signal.SIG_DFL if self._sigterm is None else self._sigterm)
-        killed = exc_type is not None and issubclass(exc_type, (Terminated, KeyboardInterrupt))
+
+    def __exit__(self, exc_type, exc, tb):
+        self._restore()
+        killed = self._signal is not None or (
+            exc_type is not None and issubclass(exc_type, (Terminated, KeyboardInterrupt)))
         self.client.set_terminated(self.run_id, "KILLED" if killed else "FAILED" if exc_type else "FINISHED")
+        if self._signal is not None and not isinstance(exc, Terminated):
+            raise Terminated(128 + self._signal) from exc  # the signal's exit status, whatever Ray made of it
         return False
 
     def log_metrics(self, metrics: dict, step: int = 0):

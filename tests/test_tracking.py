@@ -1,6 +1,8 @@
 """tasks/tracking.py on a real MLflow SQLite store: URIs, the UI command, code version, a killed run."""
 import os
+import shutil
 import signal
+import threading
 import time
 
 import pytest
@@ -20,17 +22,27 @@ def test_store_uris_and_the_ui_command(tmp_path, monkeypatch):
     assert tracking_uri(config_from_argv([])) == f"sqlite:///{tmp_path / 'data' / 'mlflow.db'}"
     server = config_from_argv(["tracking.uri=http://mlflow:5000"])
     assert tracking_uri(server) == "http://mlflow:5000" and ui_command(server) == "python -m webbrowser http://mlflow:5000"
+    assert tracking_uri(config_from_argv(["tracking.uri=./mlruns"])) == str(tmp_path / "mlruns")  # a file store
+    spaced = config_from_argv([f"data_root={tmp_path / 'my data'}"])  # the printed command survives the shell
+    assert ui_command(spaced) == f"mlflow ui --backend-store-uri 'sqlite:///{tmp_path / 'my data' / 'mlflow.db'}'"
 
 
-def test_the_code_version_comes_from_git_or_from_the_job_env(monkeypatch):
+def test_the_code_version_comes_from_git_or_from_the_job_env(monkeypatch, tmp_path):
     monkeypatch.delenv("PHYSCENE_GIT_COMMIT", raising=False)
     v = code_version()
     assert len(v["git_commit"]) == 40 and v["git_dirty"] in ("true", "false")  # the tests run in a checkout
     monkeypatch.setenv("PHYSCENE_GIT_COMMIT", "abc123")
     monkeypatch.setenv("PHYSCENE_GIT_DIRTY", "true")
     assert code_version() == {"git_commit": "abc123", "git_dirty": "true"}
-    monkeypatch.setattr(tracking, "ROOT", tracking.ROOT.anchor)  # no repository there: nothing claimed clean
     monkeypatch.delenv("PHYSCENE_GIT_COMMIT")
+    # a `git status` that fails (a timeout, a broken index) says nothing about the tree: not "clean"
+    real_git, fake = shutil.which("git"), tmp_path / "bin"
+    fake.mkdir()
+    (fake / "git").write_text(f'#!/bin/sh\n[ "$1" = status ] && exit 128\nexec {real_git} "$@"\n')
+    (fake / "git").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake}{os.pathsep}{os.environ['PATH']}")
+    assert code_version() == {"git_commit": v["git_commit"], "git_dirty": "unknown"}
+    monkeypatch.setattr(tracking, "ROOT", tracking.ROOT.anchor)  # no repository there: nothing claimed clean
     assert code_version() == {"git_commit": "unknown", "git_dirty": "unknown"}
 
 
@@ -48,3 +60,24 @@ def test_sigterm_ends_the_run_killed(tmp_path):
         with flow_run(cfg, "sigterm") as run:
             raise RuntimeError("a bug")
     assert MlflowClient(tracking_uri(cfg)).get_run(run.run_id).info.status == "FAILED"
+
+
+def test_sigterm_while_the_driver_waits_on_ray_ends_the_run_killed(tmp_path, ray_session):
+    """A flow's driver spends its time in ray.wait, where Ray turns the handler's exception into
+    SystemExit(1): the run must still end KILLED, with SIGTERM's exit status."""
+    import ray
+
+    @ray.remote
+    def nap():
+        time.sleep(60)
+
+    cfg = config_from_argv([f"data_root={tmp_path}"])
+    ref = nap.remote()
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM))
+    with pytest.raises(Terminated) as stop:
+        with flow_run(cfg, "sigterm") as run:
+            timer.start()
+            ray.wait([ref], timeout=30)
+    ray.cancel(ref, force=True)
+    assert stop.value.code == 128 + signal.SIGTERM
+    assert MlflowClient(tracking_uri(cfg)).get_run(run.run_id).info.status == "KILLED"
