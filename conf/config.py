@@ -351,6 +351,10 @@ def _merge(base: dict, extra: dict) -> dict:
     return out
 
 
+# the spellings the project's issues use for two keys: `python flows/grid_sweep.py ray_address=auto`
+ALIASES = {"ray_address": "ray.address", "tracking_uri": "tracking.uri"}
+
+
 def parse_overrides(args: list[str]) -> dict:
     """`a.b=1 c=[x,y]` -> nested dict; values are read as YAML scalars or flow lists."""
     tree: dict = {}
@@ -358,6 +362,7 @@ def parse_overrides(args: list[str]) -> dict:
         if "=" not in arg:
             raise ConfigError(f"argument {arg!r}: expected key=value (see --help)")
         key, raw = arg.split("=", 1)
+        key = ALIASES.get(key, key)
         if not key:
             raise ConfigError(f"argument {arg!r}: empty key")
         try:
@@ -466,4 +471,5 @@ def help_text(profile: str = "laptop") -> str:
                 lines.append(f"  {prefix}{f.name} = {shown}\n      {f.metadata.get('help', '')}{extra}")
 
     walk(cfg, "")
+    lines.append("aliases: " + ", ".join(f"{a}= is {k}=" for a, k in ALIASES.items()))
     return "\n".join(lines)

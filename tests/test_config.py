@@ -28,6 +28,10 @@ def test_overrides_dotted_keys_and_lists():
     # numbers in scientific notation, which YAML 1.1 alone would read as strings
     sci = config_from_argv(["cnn.lr_lenet=1e-3", "stimuli.n_train=2e5", "physics.force_scale=4.6E2"])
     assert sci.cnn.lr_lenet == 0.001 and sci.stimuli.n_train == 200_000 and sci.physics.force_scale == 460.0
+    # the spellings of the project's issues: ray_address=auto, tracking_uri=
+    alias = config_from_argv(["ray_address=auto", "tracking_uri=http://mlflow:5000"])
+    assert alias.ray.address == "auto" and alias.tracking.uri == "http://mlflow:5000"
+    assert "ray_address= is ray.address=" in help_text()
 
 
 @pytest.mark.parametrize("arg, words", [
