@@ -22,6 +22,9 @@ from tasks.flowrun import check_ipe_inputs
 from tasks.runtime import init_ray
 from tasks.tracking import flow_run, ui_command
 
+# what results_digest covers: 2, the tables, the vision's accuracy and every prediction (1: the tables)
+RESULTS_DIGEST_KIND = "2"
+
 
 def main(argv=None):
     cfg = parse_cli(argv, __doc__, check_ipe_inputs)
@@ -30,14 +33,20 @@ def main(argv=None):
     with flow_run(cfg, "grid_sweep") as run:
         out = run_experiment1(cfg, run)
         previous = run.previous_run()
-        changed = previous is not None and previous.data.tags.get("results_digest") != out["results_digest"]
-        run.set_tags({"results_digest": out["results_digest"], "results_changed": str(changed).lower(),
+        # a previous run whose digest covers other things (before predictions were in it) is not compared
+        comparable = previous is not None and previous.data.tags.get("results_digest_kind") == RESULTS_DIGEST_KIND
+        changed = comparable and previous.data.tags.get("results_digest") != out["results_digest"]
+        run.set_tags({"results_digest": out["results_digest"], "results_digest_kind": RESULTS_DIGEST_KIND,
+                      "results_changed": str(changed).lower() if comparable or previous is None else "unknown",
                       "previous_run": previous.info.run_id if previous is not None else "none"})
         run.log_metrics({k: v for k, v in out["timings"].items()} | {"wall_s": time.perf_counter() - t0})
     print(out["files"]["table1_md"].read_text())
     if changed:
         print(f"NOTE: results differ from the previous run of this config ({previous.info.run_id}): "
               f"tagged results_changed=true")
+    elif previous is not None and not comparable:
+        print(f"NOTE: the previous run of this config ({previous.info.run_id}) has a results digest of an "
+              f"older kind: not compared (results_changed=unknown)")
     print(f"artifacts: {out['folder']}")
     print(f"MLflow run {run.run_id}; open the UI with:\n  {ui_command(cfg)}")
     print(f"done in {time.perf_counter() - t0:.1f} s")

@@ -50,7 +50,9 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     ensure_datasets(cfg, [DATASET], progress=progress)
     geometry = read_dataset(cfg, DATASET, GEOMETRY_COLUMNS)
     stable = dict(zip(geometry.column("scene_id").to_pylist(), geometry.column("stable").to_pylist()))
-    run.set_tags({f"input.{DATASET}": dataset_fingerprint(cfg, DATASET), "n_scenes": len(stable)})
+    # the recipe the set was made by, and what its files hold (the images and towers the models read)
+    run.set_tags({f"input.{DATASET}": dataset_fingerprint(cfg, DATASET), "n_scenes": len(stable),
+                  f"input.{DATASET}.content": store.table_digest(read_dataset(cfg, DATASET), ["scene_id"])})
     timings["stimuli_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -81,10 +83,13 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     timings["physics_s"] = time.perf_counter() - t
 
     predictions = pa.concat_tables(preds)
-    # what we computed: not the published numbers beside them (another PUBLISHED_RESULTS is no new result)
+    # what we computed, each prediction too (a p_fall that moves but stays on its side of 0.5 changes no
+    # accuracy): not the published numbers beside them (another PUBLISHED_RESULTS is no new result)
     ours = {f"{m}/{l}": [{k: v for k, v in r.items() if not k.startswith("paper_")} for r in rows]
             for (m, l), rows in grids.items()}
-    results_digest = store.recipe_digest(ours)
+    results_digest = store.recipe_digest({
+        "tables": ours, "vision": vision,
+        "predictions": store.table_digest(predictions, ["model", "force_scale", "sigma", "phi", "scene_id"])})
     folder = Path(cfg.data_root) / "reports" / "grid_sweep" / cfg.digest()
     files = write_report(cfg, folder, grids, predictions, human_path if human is not None else None, vision)
     for (model, label), rows in grids.items():

@@ -22,6 +22,21 @@ def recipe_digest(recipe, length: int = 16) -> str:
     return hashlib.sha256(json.dumps(recipe, sort_keys=True, default=str).encode()).hexdigest()[:length]
 
 
+def table_digest(table: pa.Table, sort_by=(), length: int = 16) -> str:
+    """A digest of a table's values (its rows in `sort_by` order, columns by name), however it is chunked
+    or stored: not of a file's bytes, which name the pyarrow version that wrote them. Floats by their exact
+    repr, bytes as they are."""
+    if sort_by:
+        table = table.sort_by([(k, "ascending") for k in sort_by])
+    h = hashlib.sha256()
+    for name in sorted(table.column_names):
+        h.update(json.dumps([name, str(table.schema.field(name).type)]).encode())
+        for v in table.column(name).to_pylist():
+            b = v if isinstance(v, bytes) else json.dumps(v).encode()
+            h.update(len(b).to_bytes(8, "little") + b)
+    return h.hexdigest()[:length]
+
+
 def _read_umask() -> int:
     mask = os.umask(0)  # the only portable way to read it is to set it: done once, at import, before threads
     os.umask(mask)

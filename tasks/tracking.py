@@ -18,6 +18,7 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from conf import Config
+from tasks.tables import published_digest
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_PARAM = 6000  # MLflow's limit on a param value's length
@@ -129,7 +130,7 @@ class FlowRun:
         else:
             self.experiment_id = exp.experiment_id
         self.tags = {"flow": self.flow, "profile": cfg.profile, "config_digest": cfg.digest(),
-                     "human_responses_digest": responses_digest(cfg),
+                     "human_responses_digest": responses_digest(cfg), "published_results_digest": published_digest(),
                      "trigger": "scheduled" if cfg.tracking.scheduled else "manual", **code_version(),
                      **self._extra_tags}
         run = self.client.create_run(self.experiment_id, run_name=f"{self.flow}-{cfg.profile}", tags=self.tags)

@@ -8,6 +8,7 @@ import threading
 import time
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from mlflow.tracking import MlflowClient
@@ -16,6 +17,8 @@ from conf import config_from_argv
 from tasks.grid import cell_name, run_grid, stage_dir
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
 from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
+from tasks.store import table_digest
+from tasks.tables import published_digest
 from tasks.tracking import tracking_uri
 from helpers import TINY_GRID
 
@@ -69,6 +72,9 @@ def test_artifacts_and_child_runs(first_run):
     parent = client.get_run(out_run_id(client, exp))
     assert parent.data.tags["git_commit"] and parent.data.tags["git_dirty"] in ("true", "false")
     assert parent.data.tags["input.test"] == dataset_fingerprint(cfg, "test")
+    # and what the set's files hold, whatever their shards (a shard rewritten by hand changes it)
+    assert parent.data.tags["input.test.content"] == table_digest(read_dataset(cfg, "test"), ["scene_id"])
+    assert parent.data.tags["published_results_digest"] == published_digest()
     assert parent.data.params["physics.n_runs"] == "3"
     children = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'",
                                   max_results=200)
@@ -139,6 +145,32 @@ def test_a_rerun_whose_results_differ_is_flagged(first_run, capsys):
     assert last.data.tags["results_changed"] == "true"
     assert last.data.tags["results_digest"] == out["results_digest"]
     assert f"NOTE: results differ from the previous run of this config ({previous.info.run_id})" in capsys.readouterr().out
+    # a previous run whose digest covered less (before 2026-12-15: the tables only) is not compared
+    client.set_tag(last.info.run_id, "results_digest_kind", "1")
+    grid_sweep.main([f"data_root={root}", *TINY])
+    _, newest = latest_parent(cfg)
+    assert newest.data.tags["previous_run"] == last.info.run_id and newest.data.tags["results_changed"] == "unknown"
+    assert "has a results digest of an older kind: not compared" in capsys.readouterr().out
+
+
+def test_a_prediction_that_changes_no_accuracy_still_flags_the_rerun(first_run, capsys):
+    """One scene's p_fall moves within its side of 0.5 (as a code change could move it): every table cell
+    is as before, but the results are not."""
+    root, out = first_run
+    cfg = config_from_argv([f"data_root={root}", *TINY])
+    path = cells_of(root, cfg, "ipe_perfect", 350.0) / cell_name(0.1, 40.0)
+    original = path.read_bytes()
+    cell = pq.read_table(path)
+    p = cell.column("p_fall").to_pylist()
+    p[0] = p[0] / 2 if p[0] <= 0.5 else (1 + p[0]) / 2 if p[0] < 1 else 0.75  # pred_fall as it was
+    try:
+        pq.write_table(cell.set_column(cell.schema.get_field_index("p_fall"), "p_fall", pa.array(p)), path)
+        again = grid_sweep.main([f"data_root={root}", *TINY])
+        assert again["grids"] == out["grids"]  # no accuracy moved
+        _, last = latest_parent(cfg)
+        assert last.data.tags["results_changed"] == "true" and again["results_digest"] != out["results_digest"]
+    finally:
+        path.write_bytes(original)
 
 
 def test_an_added_sigma_computes_only_its_cells(first_run):

@@ -39,3 +39,18 @@ def test_a_failed_write_leaves_neither_the_file_nor_a_temporary(tmp_path):
     with pytest.raises(RuntimeError, match="killed"):
         store._atomic(tmp_path / "x.json", boom)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_table_digest_follows_the_values_not_their_order_chunks_or_file():
+    t = pa.table({"scene_id": ["b", "a", "c"], "p_fall": [0.4, 0.1, 0.9], "image": [b"\x00", b"\x01\x02", b""]})
+    d = store.table_digest(t, ["scene_id"])
+    shuffled = pa.concat_tables([t.slice(2), t.slice(0, 2)])  # other row order, two chunks
+    assert store.table_digest(shuffled, ["scene_id"]) == d
+    assert store.table_digest(t.select(["image", "p_fall", "scene_id"]), ["scene_id"]) == d  # column order
+    moved = t.set_column(1, "p_fall", pa.array([0.45, 0.1, 0.9]))  # on the same side of 0.5: still a change
+    assert store.table_digest(moved, ["scene_id"]) != d
+    other_bytes = t.set_column(2, "image", pa.array([b"\x00", b"\x01\x03", b""]))
+    assert store.table_digest(other_bytes, ["scene_id"]) != d
+    # bytes are length-prefixed: moving a byte across a value boundary is another table
+    split = t.set_column(2, "image", pa.array([b"\x02\x00", b"\x01", b""]))  # a, b, c: 01 02 00 either way
+    assert store.table_digest(split, ["scene_id"]) != d
