@@ -217,7 +217,7 @@ def _plan_chunks(n: int, stored, per_task: int) -> list[tuple[int, int]]:
 def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[pa.Table, pa.Table]:
     """The posterior of every scene of a stimulus dataset: (samples, scenes), in scene order, computed once.
 
-    Chunks of vision.scenes_per_task scenes run as Ray tasks; the driver writes each chunk's pair of
+    Chunks of vision.scenes_per_task scenes (fewer, so that every CPU gets one) run as Ray tasks; the driver writes each chunk's pair of
     files as it returns (samples first, then scenes: an existing scenes file marks a whole chunk), so
     a killed run keeps its finished chunks and a rerun only infers the rest. Chunks of any earlier
     chunking count: each scene is read from the first stored chunk that holds it."""
@@ -225,10 +225,15 @@ def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[
     store.remove_temporaries(folder)
     stimuli.ensure_dataset(cfg, name, progress=False)
     ids = stimuli.read_dataset(cfg, name, columns=["scene_id"]).column(0).to_pylist()
-    missing = _plan_chunks(len(ids), _stored_chunks(folder), cfg.vision.scenes_per_task)
+    stored = _stored_chunks(folder)
+    missing = _plan_chunks(len(ids), stored, cfg.vision.scenes_per_task)
     if missing:
         params, cams = vision_params(cfg), vision_cameras(cfg)
         init_ray(cfg.ray)
+        # at most an even share of the scenes per CPU: the laptop's 50 scenes were one 64-scene task on
+        # one of its 2 cores (a chain's numbers do not depend on its chunk, so nothing else changes)
+        share = -(-sum(b - a for a, b in missing) // max(1, int(ray.cluster_resources().get("CPU", 1))))
+        missing = _plan_chunks(len(ids), stored, min(cfg.vision.scenes_per_task, share))
         table = stimuli.read_dataset(cfg, name, columns=["scene_id", *VIEW_COLUMNS])
         refs = {}
         for a, b in missing:

@@ -33,17 +33,22 @@ def test_chunks_resume_and_give_the_same_posterior(tmp_path, ray_session):
     assert samples3.equals(samples) and scenes3.equals(scenes)
     # so the posterior's name, which keys the full IPE's physics, leaves the chunking out
     assert posterior_digest(other, "test") == posterior_digest(cfg, "test")
-    # a larger set infers only its new scenes, in chunks of its own size; the old ones are read as they were
+    # a larger set infers only its new scenes, in chunks of its own size (capped at an even share of the
+    # 2 CPUs: 4 new scenes, 2 a chunk); the old ones are read as they were
     grown = config_from_argv([f"data_root={tmp_path}", *ARGS, "stimuli.n_test=10", "vision.scenes_per_task=3"])
     samples4, scenes4 = run_vision(grown, "test", progress=False)
-    assert sorted(p.name for p in folder.glob("chunk-*.scenes.parquet"))[-1] == "chunk-0000009-0000010.scenes.parquet"
+    assert sorted(p.name for p in folder.glob("chunk-*.scenes.parquet"))[-1] == "chunk-0000008-0000010.scenes.parquet"
     assert scenes4.slice(0, 6).equals(scenes) and scenes4.num_rows == 10
     assert samples4.filter(pc.less(samples4.column("scene_id"), "test-000006")).equals(samples)
     assert posterior_digest(grown, "test") != posterior_digest(cfg, "test")  # another set: other physics cells
-    # ... and the same result as a fresh inference of the larger set in one chunking
-    fresh = config_from_argv([f"data_root={tmp_path / 'fresh'}", *ARGS, "stimuli.n_test=10"])
+    # ... and the same result as a fresh inference of the larger set in one chunking: 64 scenes a task
+    # would leave a CPU idle, so the 10 scenes are 2 tasks of 5
+    fresh = config_from_argv([f"data_root={tmp_path / 'fresh'}", *ARGS, "stimuli.n_test=10",
+                              "vision.scenes_per_task=64"])
     s5, r5 = run_vision(fresh, "test", progress=False)
     assert s5.equals(samples4) and r5.equals(scenes4)
+    assert sorted(p.name for p in vision_dir(fresh, "test").glob("chunk-*.scenes.parquet")) == \
+        ["chunk-0000000-0000005.scenes.parquet", "chunk-0000005-0000010.scenes.parquet"]
     for arg in ("vision.steps=300", "seed=1", "render.view_size=32", "render.view_step_deg=40",
                 "render.cam_r_mean=12", "vision.resolution=32"):
         assert posterior_digest(config_from_argv([f"data_root={tmp_path}", *ARGS, arg]), "test") != \
