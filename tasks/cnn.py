@@ -353,20 +353,14 @@ def run_sweep(cfg: Config, run=None, progress=print, stop_after: int | None = No
     for meta in records:
         _log_child(cfg, run, meta, settings, reused=True)
     lock = threading.Lock()
-    with ThreadPoolExecutor(max_workers=width) as pool:
-        pending = {pool.submit(fit_trial, cfg, t, gpu, stop_after): t for t in todo}
+    pool = ThreadPoolExecutor(max_workers=width)
+    pending = {pool.submit(fit_trial, cfg, t, gpu, stop_after): t for t in todo}
+    try:
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
                 t = pending.pop(fut)
-                try:
-                    rec = fut.result()
-                except BaseException:
-                    # a failed training stops the sweep: queued ones are dropped, running ones finish;
-                    # every checkpoint stays, so a rerun resumes
-                    for f in pending:
-                        f.cancel()
-                    raise
+                rec = fut.result()
                 if rec["predictions"] is None:
                     continue  # stopped early on purpose (stop_after): nothing to record yet
                 with lock:
@@ -375,6 +369,16 @@ def run_sweep(cfg: Config, run=None, progress=print, stop_after: int | None = No
                 records.append(meta)
                 m = meta["metrics"]
                 progress(f"  {t.key:28s} test {m['test_acc_all']:5.1f}%  ({meta['fit_seconds']:.0f} s)")
+    except BaseException as e:
+        # A failed training stops the sweep: the queued ones never start (the running ones finish). A
+        # SIGTERM or Ctrl-C stops the running ones too: ray.shutdown ends this driver's Ray Train
+        # controllers. Before, leaving the pool waited for every queued training, recording none of them.
+        # Every checkpoint stays, so a rerun resumes.
+        pool.shutdown(wait=False, cancel_futures=True)
+        if not isinstance(e, Exception):
+            ray.shutdown()
+        raise
+    pool.shutdown()
     # in plan order, not in the order trainings happened to finish: a resumed sweep reports what an
     # uninterrupted one does (the same rows in the same order, the same float sums)
     order = {t.key: i for i, t in enumerate(trials)}

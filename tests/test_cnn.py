@@ -345,3 +345,42 @@ def test_a_named_weights_file_that_is_missing_stops_the_flow_before_any_work(tmp
     assert stop.value.code == 2
     assert f"error: cnn.pretrained_weights: {tmp_path}/alexnet.pth does not exist" in capsys.readouterr().err
     assert not root.exists()  # no stimuli, no MLflow store
+
+
+def test_a_sigterm_stops_the_sweep_and_its_queued_trainings(data_root, tmp_path):
+    """SIGTERM (ray job stop, systemd) during a sweep's first training: the flow ends at once with SIGTERM's
+    status and its run KILLED; the trainings queued behind it never start. Before, leaving the thread pool
+    ran every queued training to its end and recorded none of them."""
+    import os
+    import signal
+    import subprocess
+    import time
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    # 3 trainings, one at a time (each worker takes both CPUs), each long enough to be caught running
+    args = [f"data_root={data_root}", *STIMULI, "cnn.networks=[lenet]", "cnn.sizes=[200]", "cnn.subsets=3",
+            "cnn.lenet_size=32", "cnn.epochs=200", "cnn.min_steps=0", "cnn.warmup_steps=5", "cnn.batch_size=32",
+            "cnn.cpus_per_worker=2", f"tracking.uri={uri}"]
+    cfg = cfg_for(data_root, *args[1 + len(STIMULI):])
+    trials = tcnn.plan(cfg)[0]
+    folders = [tcnn.cnn_dir(cfg) / "ray" / f"{t.key}-{tcnn.train_digest(cfg, t, tcnn.train_spec(cfg, t), False)}"
+               for t in trials]
+    flow = Path(__file__).resolve().parents[1] / "flows" / "data_sweep.py"
+    proc = subprocess.Popen([sys.executable, str(flow), *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 180
+        while not any(f.exists() for f in folders) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        time.sleep(3)  # well inside the first training (200 epochs)
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 128 + signal.SIGTERM
+    assert sum(f.exists() for f in folders) == 1  # the queued two never started
+    client = MlflowClient(uri)
+    parent = client.search_runs([client.get_experiment_by_name("data_sweep").experiment_id])[0]
+    assert parent.info.status == "KILLED"
+    assert not any(tcnn.trial_paths(cfg, t, tcnn.trial_digest(cfg, t, tcnn.train_spec(cfg, t), False))[0].exists()
+                   for t in trials)
