@@ -1,13 +1,15 @@
-"""Fit the force scale (Newtons per unit of phi) so that the perfect-perception IPE matches Table 1.
+"""Fit the force scale (Newtons per unit of phi) so that the IPE's accuracy grid matches Table 1.
 
     python flows/calibrate.py [profile=laptop] [data_root=DIR] [key=value ...] [--lo=30] [--hi=3000]
-                              [--coarse=6] [--refine=4]
+                              [--coarse=6] [--refine=4] [--model=ipe_perfect|ipe]
 
 Why: read literally (force_scale = 1: phi = 35..50 N on 500 kg blocks, friction 0.2) the force changes
 almost nothing (sliding the bottom block needs ~3,900 N), yet Table 1's accuracy falls from 94% to 64%
 along phi. Only force_scale is fitted (1-D: a coarse log-spaced grid over [lo, hi], then golden-section
 refinement in log scale), by least squares on Table 1's 25 accuracy points, using the Experiment 1 test
-set geometry (perfect perception, model "ipe_perfect"). Tables 2 and 3 are not used. Every run's draws
+set: by default its true geometry (perfect perception, --model=ipe_perfect), which keeps the force scale
+apart from the vision's settings; --model=ipe fits the full IPE (Bayesian vision), the model Table 1
+reports (docs/calibration.md compares the two fits). Tables 2 and 3 are not used. Every run's draws
 depend on (scene, run, sigma, phi), not on the scale: common random numbers make the loss a smooth
 function of the scale. The phi = 0 column does not depend on the scale and is simulated once.
 Each evaluation is a grid of tasks.grid.run_grid, stored cell by cell: a killed calibration rerun
@@ -44,8 +46,10 @@ from tasks.runtime import init_ray  # noqa: E402
 from tasks.stimuli import geometry_fingerprint  # noqa: E402
 from tasks.tables import published_results  # noqa: E402
 from tasks.tracking import flow_run  # noqa: E402
+from tasks.vision import check_vision  # noqa: E402
 
 GOLDEN = (math.sqrt(5) - 1) / 2
+MODELS = {"ipe_perfect": "perfect-perception IPE (true geometry)", "ipe": "full IPE (Bayesian vision)"}
 
 
 def log_to_mlflow(cfg, result: dict, artifacts: list[Path]) -> str:
@@ -81,17 +85,18 @@ def accuracy_grid(cfg, table, stable: dict) -> np.ndarray:
 
 
 class Objective:
-    """Accuracy grid and loss at a force scale, every evaluation remembered. The grids are the perfect
-    IPE's stored grids (run_grid): phi = 0 simulated once for every scale, finished cells reused."""
+    """Accuracy grid and loss at a force scale, every evaluation remembered. The grids are the model's
+    stored grids (run_grid), the cells Experiment 1 reads too: phi = 0 simulated once for every scale,
+    finished cells reused."""
 
-    def __init__(self, cfg, scenes, stable, target):
-        self.cfg, self.scenes, self.stable, self.target = cfg, scenes, stable, target
-        self.inputs = geometry_fingerprint(cfg, "test")  # as Experiment 1's perfect IPE: the same cells
+    def __init__(self, cfg, scenes, stable, target, model: str = "ipe_perfect", inputs: str | None = None):
+        self.cfg, self.scenes, self.stable, self.target, self.model = cfg, scenes, stable, target, model
+        self.inputs = inputs or geometry_fingerprint(cfg, "test")
         self.seen: dict[float, tuple[float, np.ndarray]] = {}
 
     def __call__(self, scale: float) -> float:
         if scale not in self.seen:
-            table = run_grid(self.cfg, self.scenes, model="ipe_perfect", force_scale=scale,
+            table = run_grid(self.cfg, self.scenes, model=self.model, force_scale=scale,
                              inputs_digest=self.inputs)
             grid = accuracy_grid(self.cfg, table, self.stable)
             self.seen[scale] = (float(np.sum((grid - self.target) ** 2)), grid)
@@ -100,7 +105,8 @@ class Objective:
 
 
 def fit_scale(f: Objective, lo: float, hi: float, coarse: int, refine: int) -> float:
-    """Coarse log-spaced grid, then golden section in log scale on the bracket around the best point."""
+    """Coarse log-spaced grid, then golden section in log scale on the bracket around the best point; returns
+    the best scale evaluated in [lo, hi]."""
     xs = np.exp(np.linspace(math.log(lo), math.log(hi), coarse))
     losses = [f(float(x)) for x in xs]
     i = int(np.argmin(losses))
@@ -113,7 +119,14 @@ def fit_scale(f: Objective, lo: float, hi: float, coarse: int, refine: int) -> f
         else:
             a, c = c, d
             d = a + GOLDEN * (b - a)
-    return min(f.seen, key=lambda s: f.seen[s][0])
+    # the best point of the search range (the literal scale 1, evaluated first, is only reported: on a
+    # tie, as few scenes give, it would win); of equal losses the smallest scale
+    inside = sorted(s for s in f.seen if lo * (1 - 1e-12) <= s <= hi * (1 + 1e-12))
+    best = min(inside, key=lambda s: f.seen[s][0])
+    if best in (inside[0], inside[-1]):
+        print(f"warning: the best force_scale, {best:g}, is an end of the search range [{lo:g}, {hi:g}]: the loss "
+              "may fall further outside it; widen --lo / --hi", flush=True)
+    return best
 
 
 def markdown(cfg, result) -> str:
@@ -125,7 +138,7 @@ def markdown(cfg, result) -> str:
         return "\n".join(rows) + "\n"
     return "\n".join([
         f"# Force scale calibration ({cfg.profile} profile, {result['n_scenes']} test scenes, "
-        f"{cfg.physics.n_runs} runs per cell)", "",
+        f"{cfg.physics.n_runs} runs per cell, {MODELS[result['model']]})", "",
         f"Fitted force_scale = **{result['force_scale']:.2f} N per unit phi** "
         f"(loss {result['loss']:.1f} squared points, RMSE {result['rmse']:.2f} points; literal scale 1: "
         f"loss {result['loss_literal']:.1f}).", "",
@@ -138,7 +151,7 @@ def markdown(cfg, result) -> str:
 
 def main(argv: list[str]) -> int:
     help_if_asked(argv, __doc__)
-    opts = {"lo": 30.0, "hi": 3000.0, "coarse": 6.0, "refine": 4.0}
+    opts = {"lo": 30.0, "hi": 3000.0, "coarse": 6.0, "refine": 4.0, "model": "ipe_perfect"}
     rest = []
     for a in argv:
         if a.startswith("--"):
@@ -147,6 +160,11 @@ def main(argv: list[str]) -> int:
                 raise ConfigError(f"--{key}: unknown option; options: {', '.join('--' + k for k in opts)}")
             if not eq:
                 raise ConfigError(f"--{key}: give its value with '=', e.g. --{key}={opts[key]:g}")
+            if key == "model":
+                if value not in MODELS:
+                    raise ConfigError(f"--model: {value!r} is not a model; choose from {', '.join(MODELS)}")
+                opts[key] = value
+                continue
             try:
                 opts[key] = float(value)
             except ValueError:
@@ -159,14 +177,22 @@ def main(argv: list[str]) -> int:
         raise ConfigError("--coarse must be >= 3 and --refine >= 0")
     cfg = config_from_argv(rest)
     preflight(cfg, ["test"])
+    model = opts["model"]
+    if model == "ipe":
+        check_vision(cfg, ["test"], True)
     target = table1(cfg)
     init_ray(cfg.ray)  # before the stimuli may be made: ray.address is honoured, and an unreachable one named
 
     geometry = test_geometry(cfg, "test")
-    scenes = perfect_scenes(geometry)
     stable = dict(zip(geometry.column("scene_id").to_pylist(), geometry.column("stable").to_pylist()))
-    print(f"calibrating force_scale on {len(scenes)} test scenes, {cfg.physics.n_runs} runs per cell", flush=True)
-    f = Objective(cfg, scenes, stable, target)
+    if model == "ipe":  # the posterior samples, as Experiment 1's full IPE reads them (the vision once)
+        from tasks.vision import inferred_scenes
+        scenes, inputs = inferred_scenes(cfg, "test")[:2]
+    else:
+        scenes, inputs = perfect_scenes(geometry), None
+    print(f"calibrating force_scale on {len(scenes)} test scenes, {cfg.physics.n_runs} runs per cell, "
+          f"{MODELS[model]}", flush=True)
+    f = Objective(cfg, scenes, stable, target, model, inputs)
     literal_loss = f(1.0)
     scale = fit_scale(f, opts["lo"], opts["hi"], int(opts["coarse"]), int(opts["refine"]))
     loss, grid = f.seen[scale]
@@ -178,7 +204,9 @@ def main(argv: list[str]) -> int:
         # what else the fitted grid depends on, so a report can tell a fit of other physics from its own
         "physics": {k: v for k, v in dataclasses.asdict(cfg.physics).items()
                     if k not in ("force_scale", "scenes_per_task")},
-        "world": dataclasses.asdict(cfg.world),
+        "world": dataclasses.asdict(cfg.world), "model": model,
+        **({"vision": {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k != "scenes_per_task"}}
+           if model == "ipe" else {}),
         "table1": target.tolist(), "grid_literal": f.seen[1.0][1].tolist(), "grid_calibrated": grid.tolist(),
         "residuals": resid.tolist(),
         "cells": [{"sigma": s, "phi": p, "table1": target[i, j], "ours": grid[i, j], "residual": resid[i, j]}
@@ -186,10 +214,11 @@ def main(argv: list[str]) -> int:
         "evaluations": [{"force_scale": s, "loss": v[0]} for s, v in sorted(f.seen.items())],
         "search": opts,
         "note": ("Only force_scale was fitted (least squares on Table 1's 25 accuracy points; Tables 2 and 3 "
-                 "unused). Table 1's sigma=0, phi=0 cell is not 100% because the paper's IPE simulated geometry "
-                 "inferred by its Bayesian vision; ours uses perfect perception, so that row's residual is "
-                 "left as it is, not tuned. For Experiment 4 the force is phi * force_scale * n_blocks / 4 "
-                 "(physics.force_per_block)."),
+                 "unused). " + ("Table 1's sigma=0, phi=0 cell is not 100% because the paper's IPE simulated "
+                               "geometry inferred by its Bayesian vision; this fit uses perfect perception, so "
+                               "that row's residual is left as it is, not tuned. " if model == "ipe_perfect" else
+                               "Fitted on the full IPE, Bayesian vision included, the model of Table 1. ")
+                 + "For Experiment 4 the force is phi * force_scale * n_blocks / 4 (physics.force_per_block)."),
     }
     out = Path(cfg.data_root) / "calibration"
     js = store.write_json(result, out / "force_scale.json")

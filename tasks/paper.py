@@ -27,7 +27,8 @@ def calibration_text(cfg: Config) -> str:
     other = _fit_differs(cfg, fit) if fit else None
     if fit and not other:
         same = abs(fit["force_scale"] - cfg.physics.force_scale) < 1e-9
-        text += (f"The fit in {path} ({fit['n_scenes']} scenes, {fit['n_runs']} runs per cell) gave "
+        on = {"ipe": "the full IPE", "ipe_perfect": "the perfect-perception IPE"}[fit.get("model", "ipe_perfect")]
+        text += (f"The fit in {path} ({on}, {fit['n_scenes']} scenes, {fit['n_runs']} runs per cell) gave "
                  f"{fit['force_scale']:.2f} (RMSE {fit['rmse']:.2f} points)"
                  + (", the value used here." if same
                     else f", not the value used here: pass physics.force_scale={fit['force_scale']:.2f}."))
@@ -45,7 +46,7 @@ def _fit_differs(cfg: Config, fit: dict) -> str:
             "sigma": list(cfg.grid.sigma), "phi": list(cfg.grid.phi)}
     out = [f"{k} {fit.get(k)!r}, here {v!r}" for k, v in ours.items() if k in fit and fit[k] != v]
     # the physics and world the fit simulated (recorded since 2026-12-15), key by key
-    for section in ("physics", "world"):
+    for section in ("physics", "world", "vision"):  # vision: a fit of the full IPE (--model=ipe)
         here = dataclasses.asdict(getattr(cfg, section))
         out += [f"{section}.{k} {v!r}, here {here[k]!r}" for k, v in (fit.get(section) or {}).items()
                 if k in here and here[k] != v]

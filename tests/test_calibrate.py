@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mlflow.tracking import MlflowClient
 
 from conf import config_from_argv
@@ -66,10 +67,58 @@ def test_a_tiny_fit_writes_logs_and_reports_both_grids(tmp_path, ray_session, ca
     assert {p: p.stat().st_mtime_ns for p in cells} == cells and again == res
 
 
+def test_the_full_ipe_can_be_fitted_on_its_posterior_samples(tmp_path, ray_session):
+    """--model=ipe: the grids are the full IPE's (the cells Experiment 1 reads), from the stored posterior;
+    the fit records the vision settings it depended on, and the report names the model."""
+    from tasks.paper import calibration_text
+    from tasks.vision import posterior_digest
+    from tasks.grid import stage_dir
+    vision = ["vision.steps=200", "vision.burn_in=100", "vision.anneal_steps=50", "vision.thin=10"]
+    args = [f"data_root={tmp_path}", *TINY, *vision]
+    assert calibrate.main([*args, "--lo=100", "--hi=1000", "--coarse=3", "--refine=0", "--model=ipe"]) == 0
+    res = json.loads((tmp_path / "calibration" / "force_scale.json").read_text())
+    assert res["model"] == "ipe" and res["vision"]["steps"] == 200 and "full IPE" in res["note"]
+    cfg = config_from_argv(args)
+    folder = stage_dir(cfg, "ipe", res["force_scale"], posterior_digest(cfg, "test"))
+    assert len(list(folder.glob("cell-*.parquet"))) == 20  # the fitted scale's forced cells, Experiment 1's
+    fitted = config_from_argv([*args, f"physics.force_scale={res['force_scale']!r}"])
+    assert "(the full IPE, 4 scenes, 2 runs per cell)" in calibration_text(fitted)
+    other = config_from_argv([*args, "vision.steps=300", f"physics.force_scale={res['force_scale']!r}"])
+    assert "vision.steps 200, here 300" in calibration_text(other)
+
+
+class Loss:
+    """A stand-in loss over the scale, remembering its evaluations as calibrate.Objective does."""
+
+    def __init__(self, f):
+        self.f, self.seen = f, {}
+
+    def __call__(self, scale):
+        self.seen.setdefault(scale, (self.f(scale), None))
+        return self.seen[scale][0]
+
+
+def test_the_fit_is_a_scale_of_the_search_range_and_an_end_of_it_is_flagged(capsys):
+    flat = Loss(lambda s: 7.0)  # every scale ties (a few scenes: whole percentages)
+    flat(1.0)  # the literal scale, evaluated first by main
+    assert calibrate.fit_scale(flat, 100.0, 1000.0, 3, 1) == pytest.approx(100.0)  # not the literal 1 outside
+    capsys.readouterr()
+    bowl = Loss(lambda s: (np.log(s) - np.log(400.0)) ** 2)
+    bowl(1.0)
+    best = calibrate.fit_scale(bowl, 100.0, 1000.0, 5, 8)
+    assert abs(np.log(best / 400.0)) < 0.05 and "warning" not in capsys.readouterr().out
+    falling = Loss(lambda s: -s)  # the loss still falls at hi: the range is too narrow
+    falling(1.0)
+    assert calibrate.fit_scale(falling, 100.0, 1000.0, 3, 2) == pytest.approx(1000.0)
+    assert "is an end of the search range [100, 1000]" in capsys.readouterr().out
+
+
 def test_bad_options_and_a_grid_other_than_table_1s_stop_before_any_work(tmp_path):
     py = sys.executable
     for args, words in ((["--coarse=1"], "--coarse must be >= 3"), (["--lo=5", "--hi=2"], "need 0 < lo < hi"),
-                        (["--step=2"], "--step: unknown option"), (["grid.sigma=[0,0.1]"], "grid.sigma / grid.phi")):
+                        (["--step=2"], "--step: unknown option"), (["grid.sigma=[0,0.1]"], "grid.sigma / grid.phi"),
+                        (["--model=lenet"], "--model: 'lenet' is not a model; choose from ipe_perfect, ipe"),
+                        (["--model=ipe", "vision.max_blocks=3"], "vision.max_blocks")):
         out = subprocess.run([py, "flows/calibrate.py", f"data_root={tmp_path}", *args], cwd=ROOT,
                              capture_output=True, text=True)
         assert out.returncode == 2 and "error: " in out.stderr and words in out.stderr, (args, out.stderr)

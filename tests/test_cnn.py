@@ -351,7 +351,6 @@ def test_a_sigterm_stops_the_sweep_and_its_queued_trainings(data_root, tmp_path)
     """SIGTERM (ray job stop, systemd) during a sweep's first training: the flow ends at once with SIGTERM's
     status and its run KILLED; the trainings queued behind it never start. Before, leaving the thread pool
     ran every queued training to its end and recorded none of them."""
-    import os
     import signal
     import subprocess
     import time
