@@ -171,6 +171,8 @@ def test_a_prediction_that_changes_no_accuracy_still_flags_the_rerun(first_run, 
         assert last.data.tags["results_changed"] == "true" and again["results_digest"] != out["results_digest"]
     finally:
         path.write_bytes(original)
+    # the stored results as they were, and the report files rewritten from them for the tests after this
+    assert grid_sweep.main([f"data_root={root}", *TINY])["results_digest"] == out["results_digest"]
 
 
 def test_an_added_sigma_computes_only_its_cells(first_run):
