@@ -144,7 +144,8 @@ class VisionConf:
                          min=0.0, min_exclusive=True)
     anneal_steps: int = _f(500, "burn-in steps over which the likelihood is tempered from 0.05 to 1 "
                            "(helps the chain find the mode; samples are kept only after burn_in)", min=0)
-    scenes_per_task: int = _f(64, "scenes per Ray task at most (fewer when that leaves a CPU idle); their chains run together in one batch", min=1)
+    scenes_per_task: int = _f(64, "scenes per Ray task at most (fewer when that would leave a CPU idle); their "
+                              "chains run together in one batch", min=1)
 
 
 @dataclass(frozen=True)

@@ -39,17 +39,16 @@ sys.path.insert(0, str(ROOT))
 from conf import ConfigError, config_from_argv  # noqa: E402
 from conf.cli import checked, help_if_asked  # noqa: E402
 from tasks import store  # noqa: E402
-from tasks.grid import run_grid  # noqa: E402
+from tasks.grid import MODEL_NAMES, run_grid  # noqa: E402
 from tasks.physics import perfect_scenes, test_geometry  # noqa: E402
 from tasks.preflight import preflight  # noqa: E402
 from tasks.runtime import init_ray  # noqa: E402
 from tasks.stimuli import geometry_fingerprint  # noqa: E402
 from tasks.tables import published_results  # noqa: E402
 from tasks.tracking import flow_run  # noqa: E402
-from tasks.vision import check_vision  # noqa: E402
+from tasks.vision import check_vision, inferred_scenes  # noqa: E402
 
 GOLDEN = (math.sqrt(5) - 1) / 2
-MODELS = {"ipe_perfect": "perfect-perception IPE (true geometry)", "ipe": "full IPE (Bayesian vision)"}
 
 
 def log_to_mlflow(cfg, result: dict, artifacts: list[Path]) -> str:
@@ -138,7 +137,7 @@ def markdown(cfg, result) -> str:
         return "\n".join(rows) + "\n"
     return "\n".join([
         f"# Force scale calibration ({cfg.profile} profile, {result['n_scenes']} test scenes, "
-        f"{cfg.physics.n_runs} runs per cell, {MODELS[result['model']]})", "",
+        f"{cfg.physics.n_runs} runs per cell, {MODEL_NAMES[result['model']]})", "",
         f"Fitted force_scale = **{result['force_scale']:.2f} N per unit phi** "
         f"(loss {result['loss']:.1f} squared points, RMSE {result['rmse']:.2f} points; literal scale 1: "
         f"loss {result['loss_literal']:.1f}).", "",
@@ -161,8 +160,8 @@ def main(argv: list[str]) -> int:
             if not eq:
                 raise ConfigError(f"--{key}: give its value with '=', e.g. --{key}={opts[key]:g}")
             if key == "model":
-                if value not in MODELS:
-                    raise ConfigError(f"--model: {value!r} is not a model; choose from {', '.join(MODELS)}")
+                if value not in MODEL_NAMES:
+                    raise ConfigError(f"--model: {value!r} is not a model; choose from {', '.join(MODEL_NAMES)}")
                 opts[key] = value
                 continue
             try:
@@ -186,12 +185,11 @@ def main(argv: list[str]) -> int:
     geometry = test_geometry(cfg, "test")
     stable = dict(zip(geometry.column("scene_id").to_pylist(), geometry.column("stable").to_pylist()))
     if model == "ipe":  # the posterior samples, as Experiment 1's full IPE reads them (the vision once)
-        from tasks.vision import inferred_scenes
         scenes, inputs = inferred_scenes(cfg, "test")[:2]
     else:
         scenes, inputs = perfect_scenes(geometry), None
     print(f"calibrating force_scale on {len(scenes)} test scenes, {cfg.physics.n_runs} runs per cell, "
-          f"{MODELS[model]}", flush=True)
+          f"{MODEL_NAMES[model]}", flush=True)
     f = Objective(cfg, scenes, stable, target, model, inputs)
     literal_loss = f(1.0)
     scale = fit_scale(f, opts["lo"], opts["hi"], int(opts["coarse"]), int(opts["refine"]))

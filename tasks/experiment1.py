@@ -14,7 +14,7 @@ import pyarrow as pa
 
 from conf import Config
 from tasks import store
-from tasks.grid import cell_accuracy, human_correlation, run_grid
+from tasks.grid import MODEL_NAMES, cell_accuracy, human_correlation, run_grid
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
 from tasks.responses import human_fall_proportions
 from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
@@ -132,7 +132,7 @@ def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, 
                f"{100 * vision['n_blocks_right']:.1f}%; horizontal error of each block's posterior mean: median "
                f"{100 * vision['median_error_m']:.1f} cm, 90th percentile {100 * vision['p90_error_m']:.1f} cm.", ""]
     for (model, label), rows in grids.items():
-        name = {"ipe": "full IPE (Bayesian vision)", "ipe_perfect": "perfect-perception IPE (true geometry)"}[model]
+        name = MODEL_NAMES[model]
         md.append(grid_markdown(rows, "acc_all", f"{name}, {label} force: accuracy, all towers", published))
         md.append(grid_markdown(rows, "acc_stable", f"{name}, {label} force: accuracy on stable towers"))
         md.append(grid_markdown(rows, "acc_unstable", f"{name}, {label} force: accuracy on unstable towers"))

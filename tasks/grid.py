@@ -22,6 +22,10 @@ from tasks import store
 from tasks.physics import SCHEMA, simulate_chunk_task, physics_params
 
 
+# the IPE's two perceptions (grid.models), as the reports name them
+MODEL_NAMES = {"ipe": "full IPE (Bayesian vision)", "ipe_perfect": "perfect-perception IPE (true geometry)"}
+
+
 def cell_name(sigma: float, phi: float) -> str:
     return f"cell-sigma{sigma:g}-phi{phi:g}.parquet"
 

@@ -9,6 +9,7 @@ from conf import Config, ConfigError
 from tasks import cnn, store
 from tasks.experiment1 import run_experiment1
 from tasks.experiments34 import cnn_predictions, run_boundary, run_transfer
+from tasks.grid import MODEL_NAMES
 from tasks.paper_report import human_scatter, limits, table2_rows, write_paper_report
 from tasks.responses import human_fall_proportions
 from tasks.stimuli import ensure_datasets
@@ -27,8 +28,8 @@ def calibration_text(cfg: Config) -> str:
     other = _fit_differs(cfg, fit) if fit else None
     if fit and not other:
         same = abs(fit["force_scale"] - cfg.physics.force_scale) < 1e-9
-        on = {"ipe": "the full IPE", "ipe_perfect": "the perfect-perception IPE"}[fit.get("model", "ipe_perfect")]
-        text += (f"The fit in {path} ({on}, {fit['n_scenes']} scenes, {fit['n_runs']} runs per cell) gave "
+        on = MODEL_NAMES[fit.get("model", "ipe_perfect")]  # fits before 2026-12-15 were all of the perfect IPE
+        text += (f"The fit in {path} (of the {on}; {fit['n_scenes']} scenes, {fit['n_runs']} runs per cell) gave "
                  f"{fit['force_scale']:.2f} (RMSE {fit['rmse']:.2f} points)"
                  + (", the value used here." if same
                     else f", not the value used here: pass physics.force_scale={fit['force_scale']:.2f}."))

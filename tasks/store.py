@@ -37,6 +37,12 @@ def table_digest(table: pa.Table, sort_by=(), length: int = 16) -> str:
     return h.hexdigest()[:length]
 
 
+def file_digest(path: Path, length: int = 16) -> str:
+    """A file's content digest, 'none' when there is no such file."""
+    path = Path(path)
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:length] if path.is_file() else "none"
+
+
 def _read_umask() -> int:
     mask = os.umask(0)  # the only portable way to read it is to set it: done once, at import, before threads
     os.umask(mask)

@@ -4,7 +4,6 @@ an installed package)."""
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
 import math
@@ -20,12 +19,6 @@ PUBLISHED = ROOT / "conf" / "zhang2016_results.json"
 def published_path() -> Path:
     """The file the paper's numbers are read from: PUBLISHED_RESULTS, else the copy in conf/."""
     return Path(os.environ.get("PUBLISHED_RESULTS") or PUBLISHED)
-
-
-def published_digest() -> str:
-    """The content digest of the paper's numbers the reports print beside ours ('none' if unreadable)."""
-    path = published_path()
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
 
 
 def published_results() -> dict:

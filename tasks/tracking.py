@@ -5,7 +5,6 @@ parent run exist before any fan-out; children point at the parent with the `mlfl
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import shlex
 import signal
@@ -18,7 +17,8 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from conf import Config
-from tasks.tables import published_digest
+from tasks import store
+from tasks.tables import published_path
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_PARAM = 6000  # MLflow's limit on a param value's length
@@ -68,8 +68,7 @@ def code_version() -> dict:
 def responses_digest(cfg: Config) -> str:
     """The human-response file's content digest ('none' without one): an input of every human figure."""
     from tasks.responses import responses_path
-    path = responses_path(cfg)
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
+    return store.file_digest(responses_path(cfg))
 
 
 class Terminated(SystemExit):
@@ -130,7 +129,8 @@ class FlowRun:
         else:
             self.experiment_id = exp.experiment_id
         self.tags = {"flow": self.flow, "profile": cfg.profile, "config_digest": cfg.digest(),
-                     "human_responses_digest": responses_digest(cfg), "published_results_digest": published_digest(),
+                     "human_responses_digest": responses_digest(cfg),
+                     "published_results_digest": store.file_digest(published_path()),
                      "trigger": "scheduled" if cfg.tracking.scheduled else "manual", **code_version(),
                      **self._extra_tags}
         run = self.client.create_run(self.experiment_id, run_name=f"{self.flow}-{cfg.profile}", tags=self.tags)

@@ -217,10 +217,11 @@ def _plan_chunks(n: int, stored, per_task: int) -> list[tuple[int, int]]:
 def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[pa.Table, pa.Table]:
     """The posterior of every scene of a stimulus dataset: (samples, scenes), in scene order, computed once.
 
-    Chunks of vision.scenes_per_task scenes (fewer, so that every CPU gets one) run as Ray tasks; the driver writes each chunk's pair of
-    files as it returns (samples first, then scenes: an existing scenes file marks a whole chunk), so
-    a killed run keeps its finished chunks and a rerun only infers the rest. Chunks of any earlier
-    chunking count: each scene is read from the first stored chunk that holds it."""
+    Chunks of vision.scenes_per_task scenes (fewer, so that every CPU gets one) run as Ray tasks; the
+    driver writes each chunk's pair of files as it returns (samples first, then scenes: an existing
+    scenes file marks a whole chunk), so a killed run keeps its finished chunks and a rerun only infers
+    the rest. Chunks of any earlier chunking count: each scene is read from the first stored chunk that
+    holds it."""
     folder = vision_dir(cfg, name)
     store.remove_temporaries(folder)
     stimuli.ensure_dataset(cfg, name, progress=False)

@@ -82,7 +82,7 @@ def test_the_full_ipe_can_be_fitted_on_its_posterior_samples(tmp_path, ray_sessi
     folder = stage_dir(cfg, "ipe", res["force_scale"], posterior_digest(cfg, "test"))
     assert len(list(folder.glob("cell-*.parquet"))) == 20  # the fitted scale's forced cells, Experiment 1's
     fitted = config_from_argv([*args, f"physics.force_scale={res['force_scale']!r}"])
-    assert "(the full IPE, 4 scenes, 2 runs per cell)" in calibration_text(fitted)
+    assert "(of the full IPE (Bayesian vision); 4 scenes, 2 runs per cell)" in calibration_text(fitted)
     other = config_from_argv([*args, "vision.steps=300", f"physics.force_scale={res['force_scale']!r}"])
     assert "vision.steps 200, here 300" in calibration_text(other)
 
@@ -117,7 +117,7 @@ def test_bad_options_and_a_grid_other_than_table_1s_stop_before_any_work(tmp_pat
     py = sys.executable
     for args, words in ((["--coarse=1"], "--coarse must be >= 3"), (["--lo=5", "--hi=2"], "need 0 < lo < hi"),
                         (["--step=2"], "--step: unknown option"), (["grid.sigma=[0,0.1]"], "grid.sigma / grid.phi"),
-                        (["--model=lenet"], "--model: 'lenet' is not a model; choose from ipe_perfect, ipe"),
+                        (["--model=lenet"], "--model: 'lenet' is not a model; choose from ipe, ipe_perfect"),
                         (["--model=ipe", "vision.max_blocks=3"], "vision.max_blocks")):
         out = subprocess.run([py, "flows/calibrate.py", f"data_root={tmp_path}", *args], cwd=ROOT,
                              capture_output=True, text=True)

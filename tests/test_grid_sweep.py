@@ -18,7 +18,8 @@ from tasks.grid import cell_name, run_grid, stage_dir
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
 from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
 from tasks.store import table_digest
-from tasks.tables import published_digest
+from tasks.store import file_digest
+from tasks.tables import published_path
 from tasks.tracking import tracking_uri
 from helpers import TINY_GRID
 
@@ -74,7 +75,7 @@ def test_artifacts_and_child_runs(first_run):
     assert parent.data.tags["input.test"] == dataset_fingerprint(cfg, "test")
     # and what the set's files hold, whatever their shards (a shard rewritten by hand changes it)
     assert parent.data.tags["input.test.content"] == table_digest(read_dataset(cfg, "test"), ["scene_id"])
-    assert parent.data.tags["published_results_digest"] == published_digest()
+    assert parent.data.tags["published_results_digest"] == file_digest(published_path())
     assert parent.data.params["physics.n_runs"] == "3"
     children = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'",
                                   max_results=200)
@@ -144,7 +145,8 @@ def test_a_rerun_whose_results_differ_is_flagged(first_run, capsys):
     assert last.data.tags["previous_run"] == previous.info.run_id
     assert last.data.tags["results_changed"] == "true"
     assert last.data.tags["results_digest"] == out["results_digest"]
-    assert f"NOTE: results differ from the previous run of this config ({previous.info.run_id})" in capsys.readouterr().out
+    assert f"NOTE: results differ from the previous run of this config ({previous.info.run_id})" in \
+        capsys.readouterr().out
     # a previous run whose digest covered less (before 2026-12-15: the tables only) is not compared
     client.set_tag(last.info.run_id, "results_digest_kind", "1")
     grid_sweep.main([f"data_root={root}", *TINY])

@@ -21,7 +21,8 @@ def test_store_uris_and_the_ui_command(tmp_path, monkeypatch):
     assert ui_command(cfg) == f"mlflow ui --backend-store-uri sqlite:///{tmp_path / 'runs' / 'mlflow.db'}"
     assert tracking_uri(config_from_argv([])) == f"sqlite:///{tmp_path / 'data' / 'mlflow.db'}"
     server = config_from_argv(["tracking.uri=http://mlflow:5000"])
-    assert tracking_uri(server) == "http://mlflow:5000" and ui_command(server) == "python -m webbrowser http://mlflow:5000"
+    assert tracking_uri(server) == "http://mlflow:5000"
+    assert ui_command(server) == "python -m webbrowser http://mlflow:5000"
     assert tracking_uri(config_from_argv(["tracking.uri=./mlruns"])) == str(tmp_path / "mlruns")  # a file store
     spaced = config_from_argv([f"data_root={tmp_path / 'my data'}"])  # the printed command survives the shell
     assert ui_command(spaced) == f"mlflow ui --backend-store-uri 'sqlite:///{tmp_path / 'my data' / 'mlflow.db'}'"
