@@ -8,7 +8,8 @@
 2. Speed on one core (BLAS pinned to one thread): 5,000 MH steps on one scene (a batch of one chain)
    and per scene when 64 scenes' chains run together (--batch-steps fewer: extrapolated); a naive sampler that renders every proposal
    with pybullet getCameraImage runs --naive-steps steps in the same process and its per-step cost
-   is extrapolated to 5,000 steps. Projected cost of the 1,000-scene test set on 2 cores.
+   is extrapolated to 5,000 steps. Two processes of a 64-scene batch each against one (the vision stage's
+   two Ray tasks on 2 cores), and from that the projected cost of the 1,000-scene test set on 2 cores.
 3. Accuracy (--accuracy N scenes per set): 4-block balanced test-like towers (offset sd 0.29) and
    3-/5-block transfer-like towers (the balancing sd): median horizontal error of the posterior mean
    per block (blocks above the bottom one, which is fixed at the origin), share of scenes whose
@@ -25,6 +26,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import multiprocessing as mp  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -116,12 +118,41 @@ def speed(renderer, naive_steps, batch_steps):
                burn_in=0, thin=1)
     naive_step = (time.perf_counter() - t) / naive_steps
     steps = PARAMS.steps
+    two = two_worker_speedup(obs, max(100, batch_steps // 5))
     return {"steps": steps, "seconds_one_scene_one_chain": one, "batched_steps_run": batch_steps,
             "seconds_per_scene_batched_64": batch,
             "naive_pybullet_steps_run": naive_steps, "naive_seconds_per_step": naive_step,
             "naive_seconds_5000_steps_extrapolated": naive_step * steps,
             "speedup_one_chain": naive_step * steps / one, "speedup_batched": naive_step * steps / batch,
-            "projected_test_set_1000_scenes_2_cores_seconds": 1000 * batch / 2}
+            **two, "projected_test_set_1000_scenes_2_cores_seconds": 1000 * batch / two["two_workers_speedup"]}
+
+
+def _batch(obs, params):
+    infer_towers(obs, CAMS, params, [np.random.default_rng(i) for i in range(len(obs))])
+
+
+def two_worker_speedup(obs, steps):
+    """Two processes, each a 64-scene batch (as two Ray tasks of the vision stage), against one alone:
+    2 x t_alone / t_pair. On this machine's two vCPUs the vision scales far worse than the physics."""
+    params = VisionParams(steps=steps, burn_in=steps // 5, thin=max(1, steps // 80), anneal_steps=steps // 10)
+    ctx = mp.get_context("fork")
+
+    def wall(k):
+        procs = [ctx.Process(target=_batch, args=(obs, params)) for _ in range(k)]
+        t = time.perf_counter()
+        for q in procs:
+            q.start()
+        for q in procs:
+            q.join()
+        return time.perf_counter() - t
+
+    alone, pair = [], []
+    for _ in range(2):  # interleaved, the median of each
+        alone.append(wall(1))
+        pair.append(wall(2))
+    a, b = float(np.median(alone)), float(np.median(pair))
+    return {"two_workers_steps_run": steps, "two_workers_seconds_alone": a, "two_workers_seconds_pair": b,
+            "two_workers_speedup": 2 * a / b}
 
 
 def accuracy(renderer, n_scenes, seed=2016, params=None):

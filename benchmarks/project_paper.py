@@ -7,7 +7,8 @@ Stages: the test set's stimuli (1,000 scenes: a 256 px image and three 128 px vi
 vision (1,000 scenes x 5,000 MH steps), and the physics: per (model, force reading) a grid of 25 cells x
 1,000 scenes x 20 runs, the phi = 0 column shared by the readings. A cell costs its column's ms per
 simulation as bench_physics measured it (phi = 0; the literal 35-50 N, like its 40 N; the calibrated force,
-like its phi = 40 x scale), divided by the measured two-worker speedup. Writes nothing; prints the table.
+like its phi = 40 x scale), divided by the measured two-worker speedup; the vision's 64-scene batches by
+theirs (bench_vision's two processes against one). Writes nothing; prints the table.
 """
 from __future__ import annotations
 
@@ -30,7 +31,9 @@ def main(argv=None):
     # a view has a quarter of the pixels; the painted field's cost scales with pixels too
     stimuli_s = n * st["pipeline_ms_per_image"] * (1 + 3 * (cfg.render.view_size / cfg.render.image_size) ** 2) \
         / 1e3 / st["ray_cpus"]
-    vision_s = vi["speed"]["seconds_per_scene_batched_64"] * n * cfg.vision.steps / vi["speed"]["steps"] / 2
+    # the vision's two tasks at once scale worse than the physics' on this machine: its own measured factor
+    vision_s = vi["speed"]["seconds_per_scene_batched_64"] * n * cfg.vision.steps / vi["speed"]["steps"] \
+        / vi["speed"]["two_workers_speedup"]
     per = ph["per_setting"]
     scale = ph["force_scale"]
 
