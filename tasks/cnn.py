@@ -10,8 +10,6 @@ driver under DATA_ROOT/cnn/trials/ and is reused as is. Workers never log to MLf
 """
 from __future__ import annotations
 
-import functools
-import hashlib
 import math
 import os
 import shutil
@@ -147,24 +145,8 @@ def train_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
     recipe = {"spec": spec.as_params(), "trial": [t.network, t.size, t.subset],
               "pool": pixels_fingerprint(cfg, "train"), "revision": CNN_REVISION,
               "workers": [c.num_workers, "gpu"] if gpu else [c.num_workers, c.cpus_per_worker, "cpu"],
-              "weights": file_digest(c.pretrained_weights) if t.network == "alexnet_pretrained" else ""}
+              "weights": store.file_digest(c.pretrained_weights) if t.network == "alexnet_pretrained" else ""}
     return store.recipe_digest(recipe, 12)
-
-
-@functools.lru_cache(maxsize=8)
-def _file_digest(path: str, size: int, mtime_ns: int) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
-
-
-def file_digest(path: str) -> str:
-    """The content's digest (read once per size and modification time): a file replaced under the same
-    name is a new input, and the same file under another path is the same one."""
-    st = os.stat(path)
-    return _file_digest(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
 
 
 def trial_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:

@@ -48,11 +48,12 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     human, human_path = human_fall_proportions(cfg)  # first: a missing or bad file stops before any work
     t = time.perf_counter()
     ensure_datasets(cfg, [DATASET], progress=progress)
-    geometry = read_dataset(cfg, DATASET, GEOMETRY_COLUMNS)
+    dataset = read_dataset(cfg, DATASET)  # once: its geometry here, all of it for the content digest
+    geometry = dataset.select(GEOMETRY_COLUMNS)
     stable = dict(zip(geometry.column("scene_id").to_pylist(), geometry.column("stable").to_pylist()))
     # the recipe the set was made by, and what its files hold (the images and towers the models read)
     run.set_tags({f"input.{DATASET}": dataset_fingerprint(cfg, DATASET), "n_scenes": len(stable),
-                  f"input.{DATASET}.content": store.table_digest(read_dataset(cfg, DATASET), ["scene_id"])})
+                  f"input.{DATASET}.content": store.table_digest(dataset, ["scene_id"])})
     timings["stimuli_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

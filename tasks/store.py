@@ -5,6 +5,7 @@ so a file that exists under its final name is complete.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -37,10 +38,20 @@ def table_digest(table: pa.Table, sort_by=(), length: int = 16) -> str:
     return h.hexdigest()[:length]
 
 
-def file_digest(path: Path, length: int = 16) -> str:
-    """A file's content digest, 'none' when there is no such file."""
-    path = Path(path)
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:length] if path.is_file() else "none"
+@functools.lru_cache(maxsize=8)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def file_digest(path) -> str:
+    """The content's digest (read once per size and modification time): a file replaced under the same
+    name is a new input, and the same file under another path is the same one."""
+    st = os.stat(path)
+    return _file_digest(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
 
 
 def _read_umask() -> int:

@@ -68,7 +68,11 @@ def code_version() -> dict:
 def responses_digest(cfg: Config) -> str:
     """The human-response file's content digest ('none' without one): an input of every human figure."""
     from tasks.responses import responses_path
-    return store.file_digest(responses_path(cfg))
+    return _digest_or_none(responses_path(cfg))
+
+
+def _digest_or_none(path: Path) -> str:
+    return store.file_digest(path) if path.is_file() else "none"
 
 
 class Terminated(SystemExit):
@@ -130,7 +134,7 @@ class FlowRun:
             self.experiment_id = exp.experiment_id
         self.tags = {"flow": self.flow, "profile": cfg.profile, "config_digest": cfg.digest(),
                      "human_responses_digest": responses_digest(cfg),
-                     "published_results_digest": store.file_digest(published_path()),
+                     "published_results_digest": _digest_or_none(published_path()),
                      "trigger": "scheduled" if cfg.tracking.scheduled else "manual", **code_version(),
                      **self._extra_tags}
         run = self.client.create_run(self.experiment_id, run_name=f"{self.flow}-{cfg.profile}", tags=self.tags)
