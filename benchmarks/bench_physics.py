@@ -66,11 +66,12 @@ def compare(towers, settings, p: ph.PhysicsParams):
     naive: pybullet's defaults (multibodies), a fresh world and all 200 steps. fast: ipe/physics.py as
     configured (maximal coordinates). fast_reduced: ipe/physics.py with pybullet's default multibodies.
     naive_maximal: a fresh world and all 200 steps with maximal coordinates, which isolates what the
-    world reuse and the early stop change (nothing, if they are right). The fast runs reset their world
+    world reuse and the early stop change (nothing, if they are right), and, timed, what they buy within
+    one physical model (the rest of fast's speedup is the coordinates'). The fast runs reset their world
     every RUNS_PER_CALL simulations, inside their timing, as simulate_falls does once per call."""
     naive_world, world, world_reduced = ph._World(), ph._world(), ph._World()
     reduced = dataclasses.replace(p, maximal_coordinates=False)
-    t = {label: dict.fromkeys(("naive", "fast", "fast_reduced"), 0.0) for label, _, _ in settings}
+    t = {label: dict.fromkeys(("naive", "fast", "fast_reduced", "naive_maximal"), 0.0) for label, _, _ in settings}
     same = {label: dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal", "graded_fast_vs_naive_maximal",
                                   "naive_shifted"), 0) for label, _, _ in settings}
     rule = {label: dict.fromkeys(("naive", "fast"), 0) for label, _, _ in settings}
@@ -95,7 +96,9 @@ def compare(towers, settings, p: ph.PhysicsParams):
             t3 = time.perf_counter()
             for k, dt in (("naive", t1 - t0), ("fast", t2 - t1), ("fast_reduced", t3 - t2)):
                 t[label][k] += dt
+            t4 = time.perf_counter()
             full, full_moved = naive_once(start, angles, newtons, p, naive_world, maximal=True)
+            t[label]["naive_maximal"] += time.perf_counter() - t4
             shifted, _ = naive_once(start + (SHIFT, 0.0, 0.0), angles, newtons, p, naive_world)
             sm = same[label]
             sm["fast"] += a == b
@@ -113,6 +116,7 @@ def compare(towers, settings, p: ph.PhysicsParams):
         tl, sm = t[label], same[label]
         row = {"sigma": sigma, "force_newtons": newtons, **{f"{k}_ms": 1e3 * v / n for k, v in tl.items()},
                "speedup": tl["naive"] / tl["fast"], "speedup_reduced": tl["naive"] / tl["fast_reduced"],
+               "speedup_vs_naive_maximal": tl["naive_maximal"] / tl["fast"],
                **{f"agreement_{k}": v / n for k, v in sm.items()}}
         if newtons == 0:
             row.update(rule_agreement_naive=rule[label]["naive"] / n, rule_agreement_fast=rule[label]["fast"] / n)
@@ -238,6 +242,7 @@ def main(argv=None):
         return sum(v[key] for v in per.values()) / len(per)
 
     naive_ms, fast_ms, reduced_ms = mean("naive_ms"), mean("fast_ms"), mean("fast_reduced_ms")
+    naive_maximal_ms = mean("naive_maximal_ms")
     print("Ray scaling (fast simulation, calibrated force, sigma=0.1):", flush=True)
     walls = ray_scaling(towers, 0.1, 40.0 * scale, p)
     ray_fig = scaling(walls)
@@ -259,6 +264,9 @@ def main(argv=None):
         "outcome_agreement_calibrated_force": float(np.mean([v["agreement_fast"] for v in forced])),
         "noise_floor_naive_vs_naive_shifted": mean("agreement_naive_shifted"),
         "noise_floor_calibrated_force": float(np.mean([v["agreement_naive_shifted"] for v in forced])),
+        # the levers other than the coordinates, within one physical model: fast against the naive run
+        # with maximal coordinates (fast_reduced against naive is the same within multibodies)
+        "naive_maximal_ms_per_sim": naive_maximal_ms, "speedup_vs_naive_maximal": naive_maximal_ms / fast_ms,
         "outcome_agreement_vs_naive_with_maximal_coordinates": mean("agreement_fast_vs_naive_maximal"),
         "graded_response_agreement_vs_naive_with_maximal_coordinates": mean("agreement_graded_fast_vs_naive_maximal"),
         "fast_reduced_ms_per_sim": reduced_ms, "speedup_reduced": naive_ms / reduced_ms,
@@ -274,7 +282,8 @@ def main(argv=None):
     print(f"naive {naive_ms:.2f} ms/sim, fast {fast_ms:.2f} ms/sim: x{naive_ms / fast_ms:.2f}; same outcome "
           f"{100 * result['outcome_agreement']:.2f}% (unforced/weak {100 * result['outcome_agreement_unforced_or_weak_force']:.2f}%, "
           f"calibrated force {100 * result['outcome_agreement_calibrated_force']:.2f}%; vs naive with maximal "
-          f"coordinates {100 * result['outcome_agreement_vs_naive_with_maximal_coordinates']:.2f}%, noise floor "
+          f"coordinates {100 * result['outcome_agreement_vs_naive_with_maximal_coordinates']:.2f}% at "
+          f"x{result['speedup_vs_naive_maximal']:.2f}, noise floor "
           f"{100 * result['noise_floor_naive_vs_naive_shifted']:.2f}%, calibrated {100 * result['noise_floor_calibrated_force']:.2f}%; moved fraction "
           f"{100 * result['graded_response_agreement_vs_naive_with_maximal_coordinates']:.2f}%); "
           f"fast_reduced x{naive_ms / reduced_ms:.2f}, same {100 * result['outcome_agreement_reduced']:.2f}%; "
