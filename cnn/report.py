@@ -40,7 +40,7 @@ def _rows(summary, networks, not_run, published_rows, cols, ours):
             rows.append({"network": net, "train_size": n, "n_models": s["n_models"],
                          **{c: round(ours(s, c), 1) for c in cols}, "paper_row": key if paper else "",
                          **{f"paper_{c}": (v if paper else "") for c, v in zip(cols, paper or [None] * len(cols))},
-                         "status": _status(s)})
+                         "status": status(s)})
     return rows
 
 
@@ -50,9 +50,9 @@ def one_answer(metrics: dict) -> bool:
     return {round(metrics["test_acc_stable"], 6), round(metrics["test_acc_unstable"], 6)} == {0.0, 100.0}
 
 
-def _status(s: dict) -> str:
+def status(s: dict) -> str:
     """'trained', or a warning naming how many of the row's models give one answer to every image."""
-    k = s.get("n_one_answer", int(one_answer(s)))
+    k = s["n_one_answer"] if "n_one_answer" in s else int(one_answer(s))
     if k:
         return f"trained, but {k} of {s['n_models']} model(s) give one answer to every test image"
     return "trained"

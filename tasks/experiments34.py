@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cnn.report import one_answer, status
 from conf import Config
 from tasks import store
 from tasks.grid import accuracy
@@ -42,7 +43,10 @@ def cnn_predictions(cfg: Config) -> tuple[pa.Table | None, dict[str, str]]:
 
 
 def _cnn_rows(table: pa.Table, sets, label_sizes) -> list[dict]:
-    """Mean accuracy over each network's subsets, per evaluation set, for the sizes in label_sizes."""
+    """Mean accuracy over each network's subsets, per evaluation set, for the sizes in label_sizes; and
+    the row's status as in Table 2: how many of its models give one answer to every Experiment 1 test
+    image. Such a model learnt nothing, yet it scores 100% on the all-stable boundary sets if that
+    answer is 'stable'."""
     d = table.select(["dataset", "network", "train_size", "subset", "stable", "pred_fall"]).to_pydict()
     cols = {k: np.array(v) for k, v in d.items()}
     rows = []
@@ -50,16 +54,26 @@ def _cnn_rows(table: pa.Table, sets, label_sizes) -> list[dict]:
         trained = sorted({s for n, s in zip(d["network"], d["train_size"]) if n == net})
         for size in label_sizes(trained):
             row = {"model": f"{NETWORK_NAMES.get(net, net)} ({size:,})", "kind": "cnn"}
+            ours = (cols["network"] == net) & (cols["train_size"] == size)
+            subsets = sorted(set(cols["subset"][ours]))
+
+            def acc(sub, name):
+                m = ours & (cols["subset"] == sub) & (cols["dataset"] == name)
+                return accuracy(cols["pred_fall"][m], cols["stable"][m]) if m.any() else None
             for name in sets:
-                accs = []
-                for sub in sorted(set(cols["subset"][(cols["network"] == net) & (cols["train_size"] == size)])):
-                    m = (cols["network"] == net) & (cols["train_size"] == size) & (cols["subset"] == sub) & \
-                        (cols["dataset"] == name)
-                    if m.any():
-                        accs.append(accuracy(cols["pred_fall"][m], cols["stable"][m])["acc_all"])
+                accs = [a["acc_all"] for a in (acc(sub, name) for sub in subsets) if a]
                 row[name] = float(np.mean(accs)) if accs else float("nan")
+            tests = [a for a in (acc(sub, "test") for sub in subsets) if a]
+            n_one = sum(one_answer({"test_acc_stable": a["acc_stable"], "test_acc_unstable": a["acc_unstable"]})
+                        for a in tests)
+            row["status"] = status({"n_one_answer": n_one, "n_models": len(subsets)})
             rows.append(row)
     return rows
+
+
+def _status_notes(rows: list[dict]) -> list[str]:
+    return [f"{r['model']}: {r['status']}; its accuracies here are no result." for r in rows
+            if r.get("status", "trained") != "trained"]
 
 
 def _sizes_shown(trained: list[int]) -> list[int]:
@@ -129,12 +143,16 @@ def bar_figure(rows: list[dict], sets, labels, title: str) -> bytes:
     return buf.getvalue()
 
 
-def _log(run: FlowRun, rows, sets, files):
+def _log(run: FlowRun, experiment: str, rows, sets, files):
+    """A child run per row, and the files under the artifact folder `experiment`: the paper flow logs
+    both experiments into one parent run, whose children and files must not clash."""
     for r in rows:
-        run.child(r["model"], {"model": r["model"], "kind": r["kind"]},
-                  {f"acc_{s}": r[s] for s in sets if not math.isnan(r[s])})
+        params = {"experiment": experiment, "model": r["model"], "kind": r["kind"],
+                  **({"status": r["status"]} if "status" in r else {})}
+        run.child(f"{experiment}: {r['model']}", params,
+                  {f"acc_{s}": r[s] for s in sets if not math.isnan(r.get(s, math.nan))})
     for f in files.values():
-        run.log_artifact(f, "report")
+        run.log_artifact(f, experiment)
 
 
 def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
@@ -154,7 +172,7 @@ def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
              f"degrees of side-on to the critical offset); accuracy = % judged stable.", *counts,
              "Paper (text): CNN accuracy barely changes across groups (LeNet 93% at VI 4); IPE and humans "
              "judge VI-4 piles as falling, and do better at lower instability."]
-    notes += [f"not run: {k}: {v}" for k, v in missing.items()]
+    notes += _status_notes(rows) + [f"not run: {k}: {v}" for k, v in missing.items()]
     md = _markdown("Experiment 3: boundary cases (accuracy %, stable towers)", rows, BOUNDARY_SETS, labels, None, notes)
     if unstable_rows:
         md += _markdown("CNNs on unstable towers that look stable (accuracy %)", unstable_rows,
@@ -165,7 +183,9 @@ def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
              "figure": store.write_bytes(bar_figure(rows, BOUNDARY_SETS, labels, "Experiment 3: stable towers by "
                                                     "visual instability"), folder / "boundary_bars.png"),
              "ipe_predictions": store.write_parquet(ipe_table, folder / "ipe_predictions.parquet")}
-    _log(run, rows, BOUNDARY_SETS, files)
+    unstable = {r["model"]: r["boundary_unstable"] for r in unstable_rows}
+    _log(run, "boundary", [{**r, "boundary_unstable": unstable.get(r["model"], math.nan)} for r in rows],
+         (*BOUNDARY_SETS, "boundary_unstable"), files)
     return {"rows": rows, "unstable_rows": unstable_rows, "files": files, "missing": missing, "folder": folder}
 
 
@@ -190,7 +210,7 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
              "from its own Table 2, so it probably used another set. CNNs trained on four-block towers only.",
              *counts, f"The IPE infers the number of blocks ({v.min_blocks} to {v.max_blocks}); {force}.",
              "Nothing here was fitted: only the force scale was, on Table 1."]
-    notes += [f"not run: {k}: {v}" for k, v in missing.items()]
+    notes += _status_notes(rows) + [f"not run: {k}: {v}" for k, v in missing.items()]
     if "ipe" in cfg.grid.models:  # how well the vision counted and placed the blocks (its runs are cached)
         from tasks.physics import test_geometry
         from tasks.vision import run_vision, vision_accuracy
@@ -205,5 +225,5 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
              "figure": store.write_bytes(bar_figure(rows, TRANSFER_SETS, ["3 blocks", "4 blocks", "5 blocks"],
                                                     "Experiment 4: transfer"), folder / "table3_bars.png"),
              "ipe_predictions": store.write_parquet(ipe_table, folder / "ipe_predictions.parquet")}
-    _log(run, rows, cols, files)
+    _log(run, "transfer", rows, cols, files)
     return {"rows": rows, "files": files, "missing": missing, "folder": folder}

@@ -70,6 +70,12 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
     parent = [r for r in runs if "mlflow.parentRunId" not in r.data.tags][0]
     assert {"report/report.md", "report/report.html"} <= {a.path for a in client.list_artifacts(parent.info.run_id,
                                                                                                  "report")}
+    # Experiments 3 and 4 log into this one parent: each keeps its own IPE predictions and child runs
+    for exp3_or_4, table in (("boundary", "boundary.md"), ("transfer", "table3.md")):
+        arts = {a.path for a in client.list_artifacts(parent.info.run_id, exp3_or_4)}
+        assert {f"{exp3_or_4}/ipe_predictions.parquet", f"{exp3_or_4}/{table}"} <= arts, arts
+    names = [r.data.tags["mlflow.runName"] for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+    assert "boundary: IPE (0.1, 40, x n/4)" in names and "transfer: IPE (0.1, 40, x n/4)" in names, names
 
 
 def test_human_rows_and_correlations_appear_with_a_response_file(with_humans):
@@ -119,3 +125,26 @@ def test_a_calibration_fit_of_another_config_is_not_cited(tmp_path):
     # other physics: a fit records its physics and world settings (flows/calibrate.py)
     (tmp_path / "calibration" / "force_scale.json").write_text(json.dumps({**fit, "physics": {"friction": 0.5}}))
     assert "physics.friction 0.5, here 0.2" in calibration_text(cfg)
+
+
+def test_a_network_with_one_answer_is_flagged_in_experiments_3_and_4():
+    """Every boundary tower is stable: a network that says 'stable' to every image scores 100% there, so
+    its row says, as Table 2's does, that it gives one answer to every Experiment 1 test image."""
+    import pyarrow as pa
+
+    from tasks.experiments34 import _cnn_rows, _status_notes
+    rows = []
+    for net, subset, says_fall in (("alexnet", 0, lambda st: False), ("lenet", 0, lambda st: not st),
+                                   ("lenet", 1, lambda st: False)):
+        for dataset, stables in (("test", [True, False, True, False]), ("boundary_vi1", [True, True])):
+            for i, st in enumerate(stables):
+                rows.append({"dataset": dataset, "network": net, "train_size": 1000, "subset": subset,
+                             "stable": st, "pred_fall": says_fall(st), "scene_id": f"{dataset}-{i}"})
+    table = pa.Table.from_pylist(rows)
+    out = {r["model"]: r for r in _cnn_rows(table, ("boundary_vi1",), lambda sizes: sizes)}
+    assert out["AlexNet (1,000)"]["boundary_vi1"] == 100.0
+    assert out["AlexNet (1,000)"]["status"] == "trained, but 1 of 1 model(s) give one answer to every test image"
+    assert out["LeNet (1,000)"]["status"] == "trained, but 1 of 2 model(s) give one answer to every test image"
+    notes = _status_notes(list(out.values()))
+    assert len(notes) == 2 and notes[0].startswith("AlexNet (1,000): trained, but 1 of 1") and "no result" in notes[0]
+    assert _status_notes([{"model": "IPE", "kind": "ipe"}]) == []
