@@ -17,6 +17,7 @@ participants to /?workerId=ID (or ?PROLIFIC_PID=ID) and they get a completion co
 import secrets
 import sys
 
+from conf import ConfigError
 from conf.cli import checked, help_if_asked, parse_cli
 from tasks.human_design import build_design, check_datasets, db_path, load_images
 from tasks.preflight import check_writable, preflight
@@ -42,6 +43,9 @@ def check_inputs(cfg, command: str):
     check_writable("human.db", db_path(cfg))
     if command == "export":  # only export writes it (serve never opens it, the analyses read it)
         check_writable("human.responses", responses_path(cfg))
+        if not db_path(cfg).is_file():  # else a mistyped path would export an empty database over the real file
+            raise ConfigError(f"human.db: no response database at {db_path(cfg)}: export reads what serve "
+                              f"collected; give the human.db= (or data_root=) that serve used")
 
 
 def main(argv=None):

@@ -71,7 +71,7 @@ def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_
 
     async def read_json(request: Request) -> dict:
         # JSON only: a cross-site form cannot send it without a CORS preflight, which we never grant.
-        if request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
+        if request.headers.get("content-type", "").split(";")[0].strip().lower() != "application/json":
             raise ProtocolError("send JSON (Content-Type: application/json)")
         try:
             declared = int(request.headers.get("content-length") or 0)

@@ -37,7 +37,7 @@ def responses_path(cfg: Config) -> Path:
 
 def read_responses(path: Path) -> list[tuple[str, int, int]]:
     """The file as (scene_id, n_responses, n_fall) rows, checked."""
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8-sig") as f:  # -sig: a spreadsheet's byte-order mark is no header
         reader = csv.reader(f)
         header = tuple(next(reader, ()))
         if header != HEADER:

@@ -125,6 +125,9 @@ def _foreign_responses(root: Path) -> str:
     ("human_experiment", None, ["export", "human.db={afile}/x.sqlite"], ["human.db:", "is a file, not a folder"]),
     ("human_experiment", None, ["export", "human.responses={afile}/out.csv"], ["human.responses:", "is a file"]),
     ("human_experiment", None, ["srve"], ["'srve' is not a command: choose serve or export"]),
+    # export of a database serve never made (a typo) would write zero counts over the real response file
+    ("human_experiment", None, ["export", "human.db={afile}.sqlite"], ["human.db: no response database at",
+                                                                         "afile.sqlite", "that serve used"]),
 ])
 def test_what_the_config_points_at_is_checked_before_any_work(flow, make, args, words, tmp_path, ray_session,
                                                               capsys, monkeypatch):

@@ -333,7 +333,7 @@ def test_the_legacy_design_digest_is_the_one_older_databases_hold(args, old):
     assert legacy == old and digest != old
 
 
-def _asgi_post(app, path: str, body: dict):
+def _asgi_post(app, path: str, body: dict, content_type: bytes = b"application/json"):
     """One POST through the real Starlette app, as uvicorn would deliver it (no server, no client lib)."""
     import asyncio
     import json
@@ -350,7 +350,7 @@ def _asgi_post(app, path: str, body: dict):
 
     scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
              "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
-             "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())],
+             "headers": [(b"content-type", content_type), (b"content-length", str(len(data)).encode())],
              "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
     asyncio.run(app(scope, receive, send))
     status = next(m["status"] for m in msgs if m["type"] == "http.response.start")
@@ -377,3 +377,14 @@ def test_an_idle_session_whose_place_was_taken_is_told_it_is_closed(tmp_path):
                                                "answer": correct(d, t) if t in d.catch_stable else "fall"})[0] == 200
     status, err = _asgi_post(app, "/api/answer", {"token": a["token"], "position": 0, "answer": "fall"})
     assert status == 410 and "places have since been taken" in err["error"]
+
+
+def test_a_media_type_in_other_case_is_json_too(tmp_path):
+    """Media types are case-insensitive (RFC 9110): Application/JSON is JSON; a form post is not."""
+    from tasks.human_app import make_app
+    d = toy_design(ids=IDS[:10])
+    app = make_app(ResponseStore(tmp_path / "r.sqlite", d, seed=7), {}, 1, "admin-token-xyz")
+    status, _ = _asgi_post(app, "/api/start", {"participant_id": "CASE"}, b"Application/JSON; charset=UTF-8")
+    assert status == 200
+    status, err = _asgi_post(app, "/api/start", {"participant_id": "FORM"}, b"application/x-www-form-urlencoded")
+    assert status == 400 and "send JSON" in err["error"], (status, err)

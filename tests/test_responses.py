@@ -16,6 +16,10 @@ def test_reads_counts_and_proportions(tmp_path):
     cfg = config_from_argv([f"data_root={tmp_path}", f"human.responses={p}"])
     props, path = human_fall_proportions(cfg)
     assert props == {"test-000000": 0.25} and path == p  # unjudged scenes carry no proportion
+    # saved by a spreadsheet, with a UTF-8 byte-order mark before the header
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    assert read_responses(bom) == read_responses(p)
 
 
 @pytest.mark.parametrize("text, words", [
