@@ -71,6 +71,16 @@ def _cnn_rows(table: pa.Table, sets, label_sizes) -> list[dict]:
     return rows
 
 
+def _ipe_note(cfg: Config) -> str:
+    """What the IPE row assumes about the number of blocks, in both experiments (the paper's vision infers
+    'position, height, and the number of blocks'; its Experiment 4 scales the force with that number)."""
+    v = cfg.vision
+    force = ("its force is phi x force_scale x n/4 of each posterior sample (physics.force_per_block, which "
+             "applies in every experiment: 4 blocks get phi x force_scale)" if cfg.physics.force_per_block else
+             "its force is phi x force_scale whatever the count (physics.force_per_block=false)")
+    return f"The IPE infers the number of blocks ({v.min_blocks} to {v.max_blocks}); {force}."
+
+
 def _status_notes(rows: list[dict]) -> list[str]:
     return [f"{r['model']}: {r['status']}; its accuracies here are no result." for r in rows
             if r.get("status", "trained") != "trained"]
@@ -169,7 +179,7 @@ def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     folder = Path(cfg.data_root) / "reports" / "boundary" / cfg.digest()
     labels = [f"VI {s[-1]}" for s in BOUNDARY_SETS]
     notes = [f"{cfg.stimuli.n_boundary} stable towers per group, restricted camera (a stimulus camera within 15 "
-             f"degrees of side-on to the critical offset); accuracy = % judged stable.", *counts,
+             f"degrees of side-on to the critical offset); accuracy = % judged stable.", *counts, _ipe_note(cfg),
              "Paper (text): CNN accuracy barely changes across groups (LeNet 93% at VI 4); IPE and humans "
              "judge VI-4 piles as falling, and do better at lower instability."]
     notes += _status_notes(rows) + [f"not run: {k}: {v}" for k, v in missing.items()]
@@ -201,15 +211,10 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
         r["avg"] = float(np.mean(vals)) if not any(math.isnan(v) for v in vals) else float("nan")
     pub = published_results()["table3_transfer"]["rows"]
     folder = Path(cfg.data_root) / "reports" / "transfer" / cfg.digest()
-    v = cfg.vision
-    force = ("its force is phi x force_scale x n/4 of each posterior sample (physics.force_per_block, which "
-             "applies in every experiment: 4 blocks get phi x force_scale)" if cfg.physics.force_per_block else
-             "its force is phi x force_scale whatever the count (physics.force_per_block=false)")
     notes = [f"{cfg.stimuli.n_transfer} towers per 3- and 5-block set; the 4-block column is the Experiment 1 test "
              f"set ({cfg.stimuli.n_test} towers), so it equals Table 2's 'all'. The paper's 4-block column differs "
              "from its own Table 2, so it probably used another set. CNNs trained on four-block towers only.",
-             *counts, f"The IPE infers the number of blocks ({v.min_blocks} to {v.max_blocks}); {force}.",
-             "Nothing here was fitted: only the force scale was, on Table 1."]
+             *counts, _ipe_note(cfg), "Nothing here was fitted: only the force scale was, on Table 1."]
     notes += _status_notes(rows) + [f"not run: {k}: {v}" for k, v in missing.items()]
     if "ipe" in cfg.grid.models:  # how well the vision counted and placed the blocks (its runs are cached)
         from tasks.physics import test_geometry
