@@ -97,7 +97,8 @@ def _ipe_and_human_rows(cfg: Config, sets, progress: bool, notes: list[str]) -> 
     human, _ = human_fall_proportions(cfg)  # first: a missing or bad file stops before any work
     preds = [ipe_predictions(cfg, name, "ipe", progress) for name in sets]
     table = pa.concat_tables(preds)
-    stable = truth(cfg, sets)
+    per_set = {name: truth(cfg, [name]) for name in sets}
+    stable = {sid: st for t in per_set.values() for sid, st in t.items()}
     label = f"IPE ({cfg.grid.chosen_sigma:g}, {cfg.grid.chosen_phi:g}"
     label += ", x n/4)" if cfg.physics.force_per_block else ")"
     row = {"model": label, "kind": "ipe"}
@@ -108,8 +109,8 @@ def _ipe_and_human_rows(cfg: Config, sets, progress: bool, notes: list[str]) -> 
     if human is not None:
         h = {"model": "Human", "kind": "human"}
         judged = []
-        for name, p in zip(sets, preds):
-            acc = human_accuracy(human, stable, p.column("scene_id").to_pylist())
+        for name in sets:
+            acc = human_accuracy(human, stable, per_set[name])  # every scene, read by the vision or not
             h[name] = acc["acc_all"] if acc else float("nan")
             judged.append(f"{name} {acc['n'] if acc else 0}")
         rows.append(h)
