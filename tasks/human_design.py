@@ -23,7 +23,7 @@ from ipe.render import TowerRenderer, encode_png
 from ipe.seeding import rng_for
 from ipe.world import visual_instability
 from tasks import store
-from tasks.human_protocol import catch_plan, catch_tower, make_groups
+from tasks.human_protocol import CATCH_RULE, catch_plan, catch_tower, make_groups
 from tasks.stimuli import camera_distribution, dataset_fingerprint, pixels_fingerprint, read_dataset
 
 CATCH_SCHEMA = pa.schema([("scene_id", pa.string()), ("group", pa.int32()), ("n_blocks", pa.int8()),
@@ -87,7 +87,8 @@ def design_digests(cfg: Config) -> tuple[str, str]:
 
 def catch_file(cfg: Config, design: Design) -> Path:
     recipe = {"design": design.digest, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render),
-              "restricted_rule": RESTRICTED_RULE}  # an unstable catch is seen with the restricted camera
+              "restricted_rule": RESTRICTED_RULE,  # an unstable catch is seen with the restricted camera
+              "catch_rule": CATCH_RULE}
     digest = store.recipe_digest(recipe)
     return human_dir(cfg) / f"catch-{digest}.parquet"
 

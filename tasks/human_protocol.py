@@ -11,6 +11,7 @@ import re
 
 import numpy as np
 
+from ipe.camera import AZIMUTH_RANGE
 from ipe.seeding import rng_for
 from ipe.world import is_stable, tower_from_support_offsets, visual_instability
 
@@ -20,6 +21,10 @@ ANSWERS = ("fall", "stand")
 PARTICIPANT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 CATCH_STABLE_MAX_VI = 0.5  # "clearly stable": every support offset under 5 cm
 CATCH_UNSTABLE_MIN_OFFSET = 0.85  # "clearly unstable": the blocks above hang >= 35 cm past the edge below
+# Bumped when the catch towers change (2: an unstable catch overhangs perpendicular to a stimulus azimuth,
+# so the camera that sees it side-on is a stimulus camera; before, its direction was uniform and a third
+# of them were seen from azimuths no stimulus has, against other walls: recognisable as catches)
+CATCH_RULE = 2
 
 
 class ProtocolError(ValueError):
@@ -71,6 +76,7 @@ def catch_tower(seed: int, group: int, k: int, stable: bool, n_blocks: int = 4, 
     if not stable:
         level = int(rng.integers(0, n_blocks - 1))
         lengths[level] = rng.uniform(CATCH_UNSTABLE_MIN_OFFSET, 1.0)
+        angles[level] = (rng.uniform(*AZIMUTH_RANGE) + rng.choice([-1.0, 1.0]) * np.pi / 2) % (2 * np.pi)
         direction = float(angles[level])
     v = np.stack([lengths * np.cos(angles), lengths * np.sin(angles)], axis=1)
     bx, by = tower_from_support_offsets(v * size)

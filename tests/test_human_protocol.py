@@ -56,6 +56,25 @@ def test_catch_towers_are_clearly_stable_or_clearly_unstable():
     assert not np.array_equal(a[0], catch_tower(2016, 4, 2, False)[0])  # a group's own towers
 
 
+def test_an_unstable_catch_is_seen_side_on_from_a_stimulus_azimuth():
+    """Its overhang is perpendicular to an azimuth of the stimuli's range, so its restricted camera is one
+    the stimuli use: its background is theirs (a third of them had other walls behind them before)."""
+    from ipe.camera import AZIMUTH_RANGE, CameraDistribution, restricted_azimuths, sample_camera
+    from ipe.seeding import rng_for
+    from ipe.world import support_offsets
+    lo_r, hi_r = AZIMUTH_RANGE
+    for g in range(60):
+        for k in (2, 3):
+            bx, by, direction = catch_tower(2016, g, k, False)
+            v = support_offsets(bx, by)
+            longest = v[np.argmax(np.linalg.norm(v, axis=1))]
+            assert np.isclose(np.cos(np.arctan2(longest[1], longest[0]) - direction), 1.0, atol=0.02)  # the overhang's
+            lo, hi = restricted_azimuths(direction)
+            assert lo_r <= lo < hi <= hi_r, (g, k, direction, lo, hi)
+            cam = sample_camera(rng_for(2016, "t", g, k), bx, by, CameraDistribution(), facing_across=direction)
+            assert lo_r <= cam.theta <= hi_r
+
+
 def test_trial_order_is_a_permutation_of_the_group_per_session():
     d = toy_design()
     o1, o2 = trial_order(d.groups[0], d.catches[0], 1), trial_order(d.groups[0], d.catches[0], 2)
