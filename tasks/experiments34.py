@@ -217,14 +217,15 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
              "from its own Table 2, so it probably used another set. CNNs trained on four-block towers only.",
              *counts, _ipe_note(cfg), "Nothing here was fitted: only the force scale was, on Table 1."]
     notes += _status_notes(rows) + [f"not run: {k}: {v}" for k, v in missing.items()]
-    if "ipe" in cfg.grid.models:  # how well the vision counted and placed the blocks (its runs are cached)
-        from tasks.physics import test_geometry
-        from tasks.vision import run_vision, vision_accuracy
-        for name in TRANSFER_SETS:
-            v = vision_accuracy(*run_vision(cfg, name, progress=False), test_geometry(cfg, name))
-            run.log_metrics({f"vision_{name}_{k}": x for k, x in v.items()})
-            notes.append(f"Bayesian vision, {name}: number of blocks right in {100 * v['n_blocks_right']:.1f}% of "
-                         f"{v['scenes']} scenes; median horizontal error {100 * v['median_error_m']:.1f} cm.")
+    # how well the vision counted and placed the blocks: the IPE row is the full IPE whatever grid.models
+    # says (that is Experiment 1's sweep), so its vision has run and is read from the cache
+    from tasks.physics import test_geometry
+    from tasks.vision import run_vision, vision_accuracy
+    for name in TRANSFER_SETS:
+        v = vision_accuracy(*run_vision(cfg, name, progress=False), test_geometry(cfg, name))
+        run.log_metrics({f"vision_{name}_{k}": x for k, x in v.items()})
+        notes.append(f"Bayesian vision, {name}: number of blocks right in {100 * v['n_blocks_right']:.1f}% of "
+                     f"{v['scenes']} scenes; median horizontal error {100 * v['median_error_m']:.1f} cm.")
     cols = (*TRANSFER_SETS, "avg")
     md = _markdown("Experiment 4: transfer (Table 3, accuracy %)", rows, cols, ["3", "4", "5", "avg"], pub, notes)
     files = {"md": store.write_text(md, folder / "table3.md"), "csv": store.write_text(rows_csv(rows), folder / "table3.csv"),

@@ -101,6 +101,9 @@ def test_without_human_data_no_human_number_is_shown(with_humans):
     assert out["unstable_rows"] and "barely unstable" in md
     t = transfer.main([f"data_root={root}", *TINY])
     assert "Human" not in t["files"]["md"].read_text().split("Published")[0]
+    # the IPE row is the full IPE whatever Experiment 1's grid.models: its vision is reported all the same
+    t = transfer.main([f"data_root={root}", *TINY, "grid.models=[ipe_perfect]"])
+    assert "Bayesian vision, transfer3: number of blocks right in" in t["files"]["md"].read_text()
     assert out["files"]["figure"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
