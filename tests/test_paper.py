@@ -51,6 +51,9 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
                     "## Figure 5"):
         assert heading in md, heading
     assert "only to Table 1" in md and "physics.force_scale = 350" in md
+    # Table 2's IPE rows are Table 1's (0.1, 40) cell: not called out-of-sample
+    assert "are Table 1's (0.1, 40) cell on the same test set" in md and "their 'all' is in-sample" in md
+    assert "Tables 2 and 3 and every other figure are out-of-sample" not in md
     assert "alexnet_pretrained" in md and "cnn.pretrained_weights" in md  # said not run, and why
     assert "(94.2, " in md and "76.5" in md  # the paper's Table 1 and Table 3 numbers beside ours
     # the (0.1, 40) cell is off the diagonal: sigma and phi swapped would put another published number there
