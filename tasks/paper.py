@@ -72,8 +72,9 @@ def _unread(cfg: Config) -> dict[str, int]:
 
 
 def check_report(cfg: Config) -> None:
-    """The report's Table 2 and Figure 5 read Experiment 1's grid at the chosen cell under the calibrated
-    force: without them their IPE rows would be missing, so that is a config error (before any work)."""
+    """The report's Table 2 and Figure 5 read Experiment 1's grid of the full IPE at the chosen cell under
+    the calibrated force: without them their IPE rows would be missing, so that is a config error (before
+    any work)."""
     g = cfg.grid
     if g.chosen_sigma not in g.sigma or g.chosen_phi not in g.phi:
         raise ConfigError(f"grid.chosen_sigma ({g.chosen_sigma:g}) and grid.chosen_phi ({g.chosen_phi:g}) must be a cell "
@@ -81,6 +82,9 @@ def check_report(cfg: Config) -> None:
     if "calibrated" not in g.forces:
         raise ConfigError(f"grid.forces: the paper's Tables 2-4 use the calibrated force; add calibrated to "
                           f"{list(g.forces)}")
+    if "ipe" not in g.models:
+        raise ConfigError(f"grid.models: the paper's Tables 1 and 2 and Figure 5 are the full IPE's (Bayesian "
+                          f"vision); add ipe to {list(g.models)}")
 
 
 def run_paper(cfg: Config, run: FlowRun, progress: bool = True) -> dict:

@@ -26,6 +26,7 @@ def run_flow(flow, argv, capsys):
     # the paper's Table 2 reads Experiment 1's grid at the chosen cell, under the calibrated force
     ("paper", ["grid.sigma=[0,0.2]"], ["grid.chosen_sigma (0.1)", "grid.sigma is [0.0, 0.2]"]),
     ("paper", ["grid.forces=[literal]"], ["grid.forces", "add calibrated"]),
+    ("paper", ["grid.models=[ipe_perfect]"], ["grid.models", "full IPE's", "add ipe to ['ipe_perfect']"]),
     # more data-parallel workers than a batch has images would leave some with nothing
     ("data_sweep", ["cnn.num_workers=40"], ["cnn.num_workers: 40 workers share each batch of 32", "at most 32"]),
     # a GPU asked for on a cluster without one (the test session's Ray has CPUs only)
