@@ -100,7 +100,9 @@ def _observation(scene: dict, params: VisionParams) -> np.ndarray:
         try:
             views.append(decode_png(data))
         except Exception as e:  # PIL raises several types for a bad file
-            raise ObservationError(f"scene {sid}: {col} is not a readable PNG ({type(e).__name__}: {e})") from None
+            # without object reprs (PIL's name the buffer's address): a rerun stores the same error row
+            why = re.sub(r"<[^<>]* at 0x[0-9a-fA-F]+>", "in memory", str(e))
+            raise ObservationError(f"scene {sid}: {col} is not a readable PNG ({type(e).__name__}: {why})") from None
     try:
         return observation_from_rgb(views, params.resolution, names=VIEW_COLUMNS, expected_size=params.view_size)
     except ObservationError as e:

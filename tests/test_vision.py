@@ -316,7 +316,8 @@ def test_bad_scenes_get_errors_and_the_others_complete(renderer):
     scenes = [{"scene_id": "good", **pngs},
               {"scene_id": "wrong_size", **pngs, "view0_png": small},
               {"scene_id": "missing", **{k: v for k, v in pngs.items() if k != "view2_png"}},
-              {"scene_id": "corrupt", **pngs, "view1_png": pngs["view1_png"][:50]}]
+              {"scene_id": "corrupt", **pngs, "view1_png": pngs["view1_png"][:50]},
+              {"scene_id": "junk", **pngs, "view2_png": b"junk"}]
     params = VisionParams(steps=300, burn_in=100, thin=10, view_size=128)
     samples, rows = infer_chunk(scenes, params, CAMS, seed=0)
     by_id = {r["scene_id"]: r for r in rows.to_pylist()}
@@ -324,6 +325,9 @@ def test_bad_scenes_get_errors_and_the_others_complete(renderer):
     assert "scene wrong_size: view0_png: image is 96 x 96 px" in by_id["wrong_size"]["error"]
     assert "scene missing: view2_png is missing" in by_id["missing"]["error"]
     assert "scene corrupt: view1_png is not a readable PNG" in by_id["corrupt"]["error"]
+    # PIL names the buffer by its address, which would differ on a rerun: the stored row must not
+    assert by_id["junk"]["error"] == ("scene junk: view2_png is not a readable PNG (UnidentifiedImageError: "
+                                      "cannot identify image file in memory)"), by_id["junk"]["error"]
     assert {r["status"] for sid, r in by_id.items() if sid != "good"} == {"error"}
     assert set(samples.column("scene_id").to_pylist()) == {"good"}
 
