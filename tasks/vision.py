@@ -7,8 +7,9 @@ The vision runs once per scene and every (sigma, phi) cell of the physics sweep 
 samples.parquet: scene_id, sample_index, n_blocks, block_x, block_y, log_likelihood (kept samples,
 after burn-in, thinned). scenes.parquet: one row per scene: status ("ok" or "error"), error (the
 message, naming the scene and the bad field), the MAP tower, posterior n, and per move type the
-number of proposals and the acceptance rate. A scene with a bad input (missing view, corrupt PNG,
-wrong size) gets its error row; the other scenes of its chunk still run.
+number of proposals and the acceptance rate (over every step, burn-in and tempered ones included).
+A scene with a bad input (missing view, corrupt PNG, wrong size) gets its error row; the other scenes
+of its chunk still run.
 Scene s's chain draws from rng_for(seed, "ipe_vision", scene_id), and its likelihood is computed on
 its own crop (ipe/vision.py), so its rows are the same whatever chunk, chunk size or data set size
 it runs in (tested).
