@@ -75,19 +75,21 @@ def compare(towers, settings, p: ph.PhysicsParams):
     same = {label: dict.fromkeys(("fast", "fast_reduced", "fast_vs_naive_maximal", "graded_fast_vs_naive_maximal",
                                   "naive_shifted"), 0) for label, _, _ in settings}
     rule = {label: dict.fromkeys(("naive", "fast"), 0) for label, _, _ in settings}
-    runs = 0
+    resets = []
     for i, (bx, by) in enumerate(towers):
+        # every setting pays one reset per RUNS_PER_CALL of its runs (counting runs across settings put
+        # every reset in a sigma = 0 setting: 6 settings divide 20 runs unevenly)
+        fresh = i % RUNS_PER_CALL == 0
         for label, sigma, newtons in settings:
             rng = rng_for("bench_physics", i, 0, sigma, newtons)
             noise, angles = ph._run_draws(rng, len(bx), sigma, p)
             start = ph.start_positions(bx + noise[:, 0], by + noise[:, 1], p.block_size)
-            fresh = runs % RUNS_PER_CALL == 0
-            runs += 1
             t0 = time.perf_counter()
             a, _ = naive_once(start, angles, newtons, p, naive_world)
             t1 = time.perf_counter()
             if fresh:
                 world.reset(p)
+                resets.append(time.perf_counter() - t1)
             b, b_moved = ph.run_once(world, start, angles, newtons, p)
             t2 = time.perf_counter()
             if fresh:
@@ -129,7 +131,7 @@ def compare(towers, settings, p: ph.PhysicsParams):
               flush=True)
     for w in (naive_world, world_reduced):
         pb.disconnect(w.client)
-    return out
+    return out, 1e3 * float(np.mean(resets))
 
 
 def _chunk(towers, sigma, newtons, p, offset, runs=4):
@@ -235,7 +237,7 @@ def main(argv=None):
     settings += [(f"sigma={s} phi=40 literal (40 N)", s, 40.0) for s in SIGMAS]
     settings += [(f"sigma={s} phi=40 x {scale:g} N", s, 40.0 * scale) for s in SIGMAS]
     print(f"{a.towers} towers x {len(settings)} settings, naive vs fast, one core:", flush=True)
-    per = compare(towers, settings, p)
+    per, reset_ms = compare(towers, settings, p)
     n_total = a.towers * len(settings)
 
     def mean(key):
@@ -259,6 +261,8 @@ def main(argv=None):
     result = {
         "towers": a.towers, "simulations_per_method": n_total, "force_scale": scale,
         "naive_ms_per_sim": naive_ms, "fast_ms_per_sim": fast_ms, "speedup": naive_ms / fast_ms,
+        # a fresh world per simulate_falls call (ipe/physics.py _World): its cost, part of fast_ms
+        "world_reset_ms": reset_ms, "world_reset_share_of_a_call": reset_ms / (RUNS_PER_CALL * fast_ms),
         "outcome_agreement": mean("agreement_fast"),
         "outcome_agreement_unforced_or_weak_force": float(np.mean([v["agreement_fast"] for v in weak])),
         "outcome_agreement_calibrated_force": float(np.mean([v["agreement_fast"] for v in forced])),

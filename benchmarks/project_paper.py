@@ -54,7 +54,8 @@ def main(argv=None):
         for force in cfg.grid.forces:
             rows.append((f"physics {model} {force} phi>0", n * runs * n_sigma * n_forced * column_ms[force]))
     rows = [(name, sims_ms / 1e3 / ph["ray_2_vs_1_speedup"]) for name, sims_ms in rows]
-    stages = [("stimuli (test set)", stimuli_s), ("vision", vision_s)] + rows
+    # only the full IPE infers the towers (tasks/experiment1.py)
+    stages = [("stimuli (test set)", stimuli_s)] + ([("vision", vision_s)] if "ipe" in cfg.grid.models else []) + rows
     total = sum(s for _, s in stages)
     for name, s in stages:
         print(f"{name:38s} {s / 60:7.1f} min")
