@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
+from threadpoolctl import threadpool_limits
 
 from ipe.camera import Camera
 from ipe.mh import ChainResult, Proposals, TowerPrior, run_chains
@@ -284,11 +285,16 @@ def infer_towers(observations: np.ndarray, cams: list[Camera], params: VisionPar
     drawing from rngs[c]."""
     col, row = pooled_offsets(params.pool)
     renderer = SilhouetteRenderer(cams, params.resolution, size=block_size, col_offset=col, row_offset=row)
-    like = TowerLikelihood(renderer, observations, params.blur_sigma, params.pixel_sd, params.max_blocks)
-    prior = params.prior()
-    X0, n0 = initial_states(like, prior)
-    return run_chains(like, X0, n0, params.steps, rngs, prior, proposals, burn_in=params.burn_in,
-                      thin=params.thin, anneal_steps=min(params.anneal_steps, params.burn_in))
+    # BLAS on one thread: OpenBLAS splits a float32 GEMM (the blur) differently by its thread count, which
+    # moves a likelihood in the 7th digit and so a chain's path (measured: 1 and 2 threads gave other
+    # samples). Unpinned, a chain's numbers would follow the process (a Ray worker gets 1 thread, a
+    # driver one per core) and the machine's core count.
+    with threadpool_limits(limits=1, user_api="blas"):
+        like = TowerLikelihood(renderer, observations, params.blur_sigma, params.pixel_sd, params.max_blocks)
+        prior = params.prior()
+        X0, n0 = initial_states(like, prior)
+        return run_chains(like, X0, n0, params.steps, rngs, prior, proposals, burn_in=params.burn_in,
+                          thin=params.thin, anneal_steps=min(params.anneal_steps, params.burn_in))
 
 
 def infer_tower(views: list, cams: list[Camera], params: VisionParams, rng: np.random.Generator,

@@ -332,6 +332,26 @@ def test_bad_scenes_get_errors_and_the_others_complete(renderer):
     assert set(samples.column("scene_id").to_pylist()) == {"good"}
 
 
+def test_a_chain_does_not_depend_on_the_blas_thread_count(renderer):
+    """OpenBLAS splits a float32 GEMM by its thread count (1 in a Ray worker, a core each in a driver):
+    unpinned, 1 and 2 threads gave other likelihoods in the 7th digit on this machine, and other samples."""
+    from threadpoolctl import threadpool_limits
+
+    from tasks.vision import infer_chunk
+    rng = np.random.default_rng(9)
+    scenes = []
+    for i in range(2):
+        bx, by = sample_tower(rng, 3, 0.2)
+        scenes.append({"scene_id": f"s{i}", **{f"view{v}_png": encode_png(renderer.render(bx, by, c, 128))
+                                                for v, c in enumerate(CAMS)}})
+    params = VisionParams(steps=300, burn_in=100, thin=10)
+    with threadpool_limits(limits=2, user_api="blas"):
+        two = infer_chunk(scenes, params, CAMS, seed=3)
+    with threadpool_limits(limits=1, user_api="blas"):
+        one = infer_chunk(scenes, params, CAMS, seed=3)
+    assert two[0].equals(one[0]) and two[1].equals(one[1])
+
+
 def test_ray_chunks_match_in_process_and_feed_the_physics(renderer, ray_session):
     """Real Ray: a chunk task returns exactly what the in-process call does (per-scene seeds), and
     physics_scenes gives 20 deterministic candidate towers per scene."""
