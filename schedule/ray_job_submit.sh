@@ -18,8 +18,26 @@ if [ "$commit" = unknown ]; then dirty=unknown
 elif [ -n "$(git status --porcelain)" ]; then dirty=true
 else dirty=false
 fi
-"$ray_bin" job submit --address "${RAY_DASHBOARD:?set RAY_DASHBOARD, e.g. http://head:8265}" --working-dir . \
-  --runtime-env-json "{\"env_vars\": {\"PHYSCENE_GIT_COMMIT\": \"$commit\", \"PHYSCENE_GIT_DIRTY\": \"$dirty\"}}" \
-  -- \
-  python flows/grid_sweep.py profile=paper ray.address=auto data_root="${DATA_ROOT:?set DATA_ROOT}" \
-  tracking.scheduled=true "$@"
+address="${RAY_DASHBOARD:?set RAY_DASHBOARD, e.g. http://head:8265}"
+data_root="${DATA_ROOT:?set DATA_ROOT}"
+wait_s="${SUBMIT_RETRY_WAIT_S:-10}"
+log="$(mktemp)"
+trap 'rm -f "$log"' EXIT
+# A head that has just started may take the request before its job agent is up ("No available agent
+# to submit job, please try again later"): nothing was submitted then, so try again; any other failure
+# is the job's own and ends the script with its status.
+for attempt in 1 2 3 4 5 6; do
+  set +e
+  "$ray_bin" job submit --address "$address" --working-dir . \
+    --runtime-env-json "{\"env_vars\": {\"PHYSCENE_GIT_COMMIT\": \"$commit\", \"PHYSCENE_GIT_DIRTY\": \"$dirty\"}}" \
+    -- \
+    python flows/grid_sweep.py profile=paper ray.address=auto data_root="$data_root" \
+    tracking.scheduled=true "$@" 2>&1 | tee "$log"
+  status=${PIPESTATUS[0]}
+  set -e
+  [ "$status" -eq 0 ] && exit 0
+  grep -q "No available agent to submit job" "$log" || exit "$status"
+  echo "ray_job_submit.sh: the head has no job agent up yet; trying again in ${wait_s} s ($attempt of 6)" >&2
+  sleep "$wait_s"
+done
+exit "$status"

@@ -66,3 +66,37 @@ def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
     assert parents[0].data.tags["git_dirty"] in ("true", "false")
     report = next((data / "reports" / "grid_sweep").iterdir())
     assert pq.read_table(report / "predictions.parquet").num_rows == 2 * 2 * 4 * 6
+
+
+def test_the_submit_script_retries_only_a_head_without_its_job_agent(tmp_path):
+    """A head just started can refuse a job before its agent is up (seen under load in CI): the script
+    tries again. Any other failure is the job's and ends it with that status. RAY_BIN (a documented
+    override) points at a stand-in that answers as `ray job submit` does, so the test needs no cluster."""
+    calls = tmp_path / "calls"
+    fake = tmp_path / "ray"
+    fake.write_text("#!/usr/bin/env bash\n"
+                    f"echo call >> {calls}\n"
+                    f"n=$(wc -l < {calls})\n"
+                    'if [ "$n" -le "${FAIL_AGENT:-0}" ]; then\n'
+                    "  echo 'RuntimeError: Request failed with status code 500: No available agent to submit job, "
+                    "please try again later..' >&2; exit 1\n"
+                    "fi\n"
+                    'if [ -n "${FAIL_JOB:-}" ]; then echo "Job failed" >&2; exit "$FAIL_JOB"; fi\n'
+                    "echo \"Job 'raysubmit_x' succeeded\"\n")
+    fake.chmod(0o755)
+    env = dict(os.environ, RAY_BIN=str(fake), RAY_DASHBOARD="http://127.0.0.1:1", DATA_ROOT=str(tmp_path / "d"),
+               SUBMIT_RETRY_WAIT_S="0")
+
+    def submit(**extra):
+        calls.write_text("")
+        out = subprocess.run(["bash", "schedule/ray_job_submit.sh"], cwd=ROOT, capture_output=True, text=True,
+                             env=dict(env, **extra), timeout=60)
+        return out, len(calls.read_text().splitlines())
+
+    out, n = submit(FAIL_AGENT="2")
+    assert out.returncode == 0 and n == 3 and "succeeded" in out.stdout, out.stdout + out.stderr
+    assert "no job agent up yet; trying again in 0 s (1 of 6)" in out.stderr
+    out, n = submit(FAIL_JOB="3")
+    assert out.returncode == 3 and n == 1, out.stdout + out.stderr
+    out, n = submit(FAIL_AGENT="9")
+    assert out.returncode == 1 and n == 6, out.stdout + out.stderr
