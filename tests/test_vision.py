@@ -332,18 +332,24 @@ def test_bad_scenes_get_errors_and_the_others_complete(renderer):
     assert set(samples.column("scene_id").to_pylist()) == {"good"}
 
 
+def _three_block_scenes(renderer, n: int) -> list[dict]:
+    """n scenes (s0, s1, ...) of random 3-block towers, as the stage reads them: the three views' PNGs."""
+    rng = np.random.default_rng(9)
+    scenes = []
+    for i in range(n):
+        bx, by = sample_tower(rng, 3, 0.2)
+        scenes.append({"scene_id": f"s{i}", **{f"view{v}_png": encode_png(renderer.render(bx, by, c, 128))
+                                                for v, c in enumerate(CAMS)}})
+    return scenes
+
+
 def test_a_chain_does_not_depend_on_the_blas_thread_count(renderer):
     """OpenBLAS splits a float32 GEMM by its thread count (1 in a Ray worker, a core each in a driver):
     unpinned, 1 and 2 threads gave other likelihoods in the 7th digit on this machine, and other samples."""
     from threadpoolctl import threadpool_limits
 
     from tasks.vision import infer_chunk
-    rng = np.random.default_rng(9)
-    scenes = []
-    for i in range(2):
-        bx, by = sample_tower(rng, 3, 0.2)
-        scenes.append({"scene_id": f"s{i}", **{f"view{v}_png": encode_png(renderer.render(bx, by, c, 128))
-                                                for v, c in enumerate(CAMS)}})
+    scenes = _three_block_scenes(renderer, 2)
     params = VisionParams(steps=300, burn_in=100, thin=10)
     with threadpool_limits(limits=2, user_api="blas"):
         two = infer_chunk(scenes, params, CAMS, seed=3)
@@ -358,12 +364,7 @@ def test_ray_chunks_match_in_process_and_feed_the_physics(renderer, ray_session)
     import ray
 
     from tasks.vision import _infer_chunk_task, infer_chunk, physics_scenes
-    rng = np.random.default_rng(9)
-    scenes = []
-    for i in range(3):
-        bx, by = sample_tower(rng, 3, 0.2)
-        scenes.append({"scene_id": f"s{i}", **{f"view{v}_png": encode_png(renderer.render(bx, by, c, 128))
-                                                for v, c in enumerate(CAMS)}})
+    scenes = _three_block_scenes(renderer, 3)
     params = VisionParams(steps=400, burn_in=100, thin=10)
     local = infer_chunk(scenes, params, CAMS, seed=3)
     s_ref, r_ref = _infer_chunk_task.remote(scenes, params, CAMS, 3)
