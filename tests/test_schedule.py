@@ -30,10 +30,12 @@ def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
     # a head of its own (own ports and temp dir; the test session's Ray is untouched), killed with its group;
     # a short temp dir: Ray's socket paths must fit in 107 characters
     temp = tempfile.mkdtemp(prefix="rayh-", dir="/tmp")
-    head = subprocess.Popen([str(Path(venv_bin) / "ray"), "start", "--head", "--block", "--num-cpus=2",
-                             "--include-dashboard=true", "--dashboard-host=127.0.0.1", "--disable-usage-stats",
-                             f"--temp-dir={temp}", *[f"--{k}={v}" for k, v in ports.items()]],
-                            env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    head_log = tmp_path / "ray_head.log"  # why a head that exits did so, in the failure message
+    with open(head_log, "w") as log:
+        head = subprocess.Popen([str(Path(venv_bin) / "ray"), "start", "--head", "--block", "--num-cpus=2",
+                                 "--include-dashboard=true", "--dashboard-host=127.0.0.1", "--disable-usage-stats",
+                                 f"--temp-dir={temp}", *[f"--{k}={v}" for k, v in ports.items()]],
+                                env=env, start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
     try:
         deadline = time.time() + 120
         while True:
@@ -41,7 +43,8 @@ def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
                 urllib.request.urlopen(f"http://127.0.0.1:{dashboard}/api/version", timeout=2)
                 break
             except OSError:
-                assert time.time() < deadline and head.poll() is None, "the Ray head did not start"
+                assert time.time() < deadline and head.poll() is None, \
+                    f"the Ray head did not start (exit {head.poll()}):\n" + head_log.read_text()[-3000:]
                 time.sleep(0.5)
         data = tmp_path / "shared"
         job = subprocess.run(["bash", "schedule/ray_job_submit.sh", *TINY_GRID], cwd=ROOT, capture_output=True, text=True,
