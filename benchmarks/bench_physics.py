@@ -47,14 +47,20 @@ SHIFT = 1e-6  # m, every block's start moved along x for the noise floor (the si
 
 
 def naive_once(start: np.ndarray, angles: np.ndarray, force: float, p: ph.PhysicsParams, world: ph._World,
-               maximal: bool = False) -> tuple[bool, float]:
-    """Everything made anew for this one run (resetSimulation, ground, shapes, bodies), all 200 steps."""
+               maximal: bool = False, engine: dict | None = None, before_step=None) -> tuple[bool, float]:
+    """Everything made anew for this one run (resetSimulation, ground, shapes, bodies), all 200 steps.
+    engine: Bullet parameters set after the reset; before_step(client, bodies): called before each step
+    (both for benchmarks/coordinate_models.py)."""
     q = dataclasses.replace(p, maximal_coordinates=maximal)
     world.reset(q)
+    if engine:
+        pb.setPhysicsEngineParameter(physicsClientId=world.client, **engine)
     bodies, c = world.place(start, q), world.client
     for k in range(p.n_steps):
         if k < p.n_force_steps and force > 0:
             ph.push(c, bodies[0], k, angles, force, p)  # the same perturbation and outcome rule as the fast run
+        if before_step:
+            before_step(c, bodies)
         pb.stepSimulation(physicsClientId=c)
     return ph.outcome(c, bodies, start, p)
 

@@ -13,7 +13,6 @@ only moves both is not mistaken for one that brings them together.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -22,11 +21,13 @@ import pybullet as pb
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from ipe import physics as ph  # noqa: E402
 from ipe.seeding import rng_for  # noqa: E402
 from ipe.world import offset_sd_for, sample_tower  # noqa: E402
 from tasks.store import write_json  # noqa: E402
+from bench_physics import naive_once  # noqa: E402  (its naive run: fresh world, all 200 steps)
 
 SCALE = 461.0  # the calibrated force scale (conf's default)
 SETTINGS = {"pybullet defaults": {}, "pyramid friction": dict(enableConeFriction=0),
@@ -50,19 +51,9 @@ def _damp_as_multibody(c: int, bodies, mass: float, inertia: float):
 
 
 def full_run(world, start, angles, force, p, maximal: bool, engine: dict, damp: bool = False) -> bool:
-    q = dataclasses.replace(p, maximal_coordinates=maximal)
-    world.reset(q)
-    if engine:
-        pb.setPhysicsEngineParameter(physicsClientId=world.client, **engine)
-    bodies, c = world.place(start, q), world.client
     mass = p.density * p.block_size ** 3
-    for k in range(p.n_steps):
-        if k < p.n_force_steps and force > 0:
-            ph.push(c, bodies[0], k, angles, force, p)
-        if damp:
-            _damp_as_multibody(c, bodies, mass, mass * p.block_size ** 2 / 6)
-        pb.stepSimulation(physicsClientId=c)
-    return ph.outcome(c, bodies, start, p)[0]
+    damping = (lambda c, bodies: _damp_as_multibody(c, bodies, mass, mass * p.block_size ** 2 / 6)) if damp else None
+    return naive_once(start, angles, force, p, world, maximal, engine, damping)[0]
 
 
 def main(argv=None):
