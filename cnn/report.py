@@ -1,7 +1,7 @@
 """Tables 2 and 3 (CNN rows beside the paper's) and Figure 4 (accuracy vs training size), from summaries.
 
-`summary` maps (network, train_size) to means over subsets (`test_acc_all`, ..., and `<key>_sd`).
-"""
+`summary` maps (network, train_size) to means over subsets (`test_acc_all`, ..., and `<key>_sd`), the
+model count and the range of the training subsets' stable share (`train_stable_pct_min`, `_max`)."""
 from __future__ import annotations
 
 import csv
@@ -29,7 +29,8 @@ def _rows(summary, networks, not_run, published_rows, cols, ours):
     rows = []
     for net in networks:
         if net in not_run:
-            rows.append({"network": net, "train_size": "", "n_models": 0, **{c: "" for c in cols},
+            rows.append({"network": net, "train_size": "", "n_models": 0, "train_stable_pct": "",
+                         **{c: "" for c in cols},
                          "paper_row": "", **{f"paper_{c}": "" for c in cols}, "status": not_run[net]})
             continue
         for (n_net, n), s in sorted(summary.items()):
@@ -38,10 +39,16 @@ def _rows(summary, networks, not_run, published_rows, cols, ours):
             key = paper_key(net, n)
             paper = published_rows.get(key) if key else None
             rows.append({"network": net, "train_size": n, "n_models": s["n_models"],
-                         **{c: round(ours(s, c), 1) for c in cols}, "paper_row": key if paper else "",
+                         "train_stable_pct": _pct_range(s), **{c: round(ours(s, c), 1) for c in cols}, "paper_row": key if paper else "",
                          **{f"paper_{c}": (v if paper else "") for c, v in zip(cols, paper or [None] * len(cols))},
                          "status": status(s)})
     return rows
+
+
+def _pct_range(s: dict) -> str:
+    """The training subsets' share of stable towers: '52.0', or '41.0-58.0' over several subsets."""
+    lo, hi = round(s["train_stable_pct_min"], 1), round(s["train_stable_pct_max"], 1)
+    return f"{lo}" if lo == hi else f"{lo}-{hi}"
 
 
 def one_answer(metrics: dict) -> bool:

@@ -299,11 +299,24 @@ def record_trial(cfg: Config, rec: dict) -> dict:
     store.write_parquet(table, pred_path)
     meta = {"key": t.key, "network": t.network, "train_size": t.size, "subset": t.subset, "digest": rec["digest"],
             "spec": rec["spec"].as_params(), "history": rec["history"], "fit_seconds": rec["fit_seconds"],
-            "metrics": trial_metrics(table)}
+            "train_stable_pct": rec["train_stable_pct"], "metrics": trial_metrics(table)}
     store.write_json(meta, meta_path)
     if not cfg.cnn.keep_checkpoints:
         shutil.rmtree(rec["storage"], ignore_errors=True)
     return meta
+
+
+def pool_labels(cfg: Config) -> np.ndarray:
+    """The training pool's `stable` labels in scene order (the one column read, not the images)."""
+    return np.concatenate([pq.read_table(f, columns=["stable"]).column("stable").to_numpy(zero_copy_only=False)
+                           for f in dataset_files(cfg, "train")]).astype(bool)
+
+
+def train_stable_pct(cfg: Config, labels: np.ndarray, network: str, size: int, subset: int) -> float:
+    """The share (%) of stable towers in a training subset. The subsets are drawn without regard to the
+    label, so a small one is not half and half (from a half-stable pool, 50 +- 5% at 100 images), which shifts a network's
+    bias between the stable and the unstable half of Table 2."""
+    return 100.0 * float(labels[subset_indices(len(labels), size, cfg.seed, subset)].mean())
 
 
 def trial_metrics(table: pa.Table) -> dict:
@@ -339,7 +352,10 @@ def run_sweep(cfg: Config, run=None, progress=print, stop_after: int | None = No
         else:
             todo.append(t)
     progress(f"{len(trials)} trainings ({len(records)} already done), {width} at a time on {settings['device']}")
+    labels = pool_labels(cfg)
     for meta in records:
+        meta.setdefault("train_stable_pct", train_stable_pct(cfg, labels, meta["network"], meta["train_size"],
+                                                             meta["subset"]))  # a record of before it was kept
         _log_child(cfg, run, meta, settings, reused=True)
     lock = threading.Lock()
     pool = ThreadPoolExecutor(max_workers=width)
@@ -352,6 +368,7 @@ def run_sweep(cfg: Config, run=None, progress=print, stop_after: int | None = No
                 rec = fut.result()
                 if rec["predictions"] is None:
                     continue  # stopped early on purpose (stop_after): nothing to record yet
+                rec["train_stable_pct"] = train_stable_pct(cfg, labels, t.network, t.size, t.subset)
                 with lock:
                     meta = record_trial(cfg, rec)
                     _log_child(cfg, run, meta, settings, reused=False)
@@ -385,20 +402,25 @@ def _log_child(cfg, run, meta: dict, settings: dict, reused: bool):
               "cache_mb": cfg.cnn.cache_mb, "optimizer": "SGD", **settings}
     history = {k: [h[k] for h in hist] for k in ("train_loss", "train_acc", "lr", "clipped_frac", "images_per_s",
                                                    "epoch_seconds")}
-    metrics = {**meta["metrics"], "fit_seconds": meta["fit_seconds"], "epochs_run": len(hist)}
+    metrics = {**meta["metrics"], "fit_seconds": meta["fit_seconds"], "epochs_run": len(hist),
+               "train_stable_pct": meta["train_stable_pct"]}
     run.child(meta["key"], params, metrics, tags={"status": "finished", "reused": str(reused).lower()},
               metric_history=history)
 
 
 def summarize(records: list[dict]) -> dict:
-    """Mean and sample sd (ddof 1; 0 for a single subset) over subsets per (network, size) of every metric."""
+    """Mean and sample sd (ddof 1; 0 for a single subset) over subsets per (network, size) of every metric,
+    and the range of the subsets' stable share (train_stable_pct_min, _max)."""
     groups: dict = {}
     for r in records:
-        groups.setdefault((r["network"], r["train_size"]), []).append(r["metrics"])
+        groups.setdefault((r["network"], r["train_size"]), []).append(r)
     out = {}
-    for (net, n), ms in sorted(groups.items()):
+    for (net, n), rs in sorted(groups.items()):
+        ms = [r["metrics"] for r in rs]
         keys = ms[0].keys()
+        stable = [r["train_stable_pct"] for r in rs]
         out[(net, n)] = {"n_models": len(ms), "n_one_answer": sum(one_answer(m) for m in ms),
+                         "train_stable_pct_min": min(stable), "train_stable_pct_max": max(stable),
                          **{k: float(np.mean([m[k] for m in ms])) for k in keys},
                          **{f"{k}_sd": float(np.std([m[k] for m in ms], ddof=1)) if len(ms) > 1 else 0.0
                             for k in keys}}

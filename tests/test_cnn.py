@@ -1,4 +1,5 @@
 """CNNs end to end on real stimuli: networks, streaming data, exact resume, Ray Train sweep with MLflow."""
+import json
 import sys
 from pathlib import Path
 
@@ -269,8 +270,19 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     table2 = paths["table2_cnn_md"].read_text()
     assert "not run" in table2 and "lenet(1000)" in table2
     assert paths["figure4"].read_bytes()[:4] == b"\x89PNG"
-    # a rerun reuses the finished training (no refit) and logs it again under a new parent
+    # the training set's share of stable towers (here the whole pool), in the child run and Table 2
+    pool = pa.concat_tables([pq.read_table(f) for f in dataset_files(cfg_for(data_root), "train")])
+    share = 100 * np.mean(pool.column("stable").to_pylist())
+    assert lenet.data.metrics["train_stable_pct"] == pytest.approx(share)
+    assert f"| lenet | 1000 | 1 | {round(share, 1)} |" in table2
+    # a rerun reuses the finished training (no refit) and logs it again under a new parent; a record
+    # written before the stable share was kept gets it from the pool
+    meta_file, = (tcnn.cnn_dir(cfg_for(data_root)) / "trials").glob("lenet-n1000-s0-*.json")
+    meta = json.loads(meta_file.read_text())
+    del meta["train_stable_pct"]
+    meta_file.write_text(json.dumps(meta))
     sweep2, _ = data_sweep.main(args)
+    assert sweep2["records"][0]["train_stable_pct"] == pytest.approx(share)
     assert sweep2["records"][0]["metrics"] == sweep["records"][0]["metrics"]
     assert sweep2["records"][0]["fit_seconds"] == sweep["records"][0]["fit_seconds"]
     again = client.search_runs([exp.experiment_id])
@@ -285,7 +297,8 @@ def test_only_the_papers_training_sizes_sit_beside_its_rows():
     every image is flagged."""
     from cnn.report import table2
     from tasks.tables import published_results
-    s = {"n_models": 1, "test_acc_stable": 60.0, "test_acc_unstable": 70.0, "test_acc_all": 65.0}
+    s = {"n_models": 1, "test_acc_stable": 60.0, "test_acc_unstable": 70.0, "test_acc_all": 65.0,
+         "train_stable_pct_min": 52.0, "train_stable_pct_max": 52.0}
     rows = table2({("lenet", n): s for n in (1000, 2000, 200_000)}, ["lenet"], {}, published_results())
     assert [(r["train_size"], r["paper_row"]) for r in rows] == [(1000, "lenet(1000)"), (2000, ""),
                                                                  (200_000, "lenet(200k)")]
@@ -297,9 +310,12 @@ def test_only_the_papers_training_sizes_sit_beside_its_rows():
     # a network that answers 'fall' to every image is flagged, not shown as a plain 50%; counted per model
     from tasks.cnn import summarize
     always_fall = {"test_acc_stable": 0.0, "test_acc_unstable": 100.0, "test_acc_all": 50.0}
-    records = [{"network": "alexnet", "train_size": 500, "metrics": m} for m in (always_fall, s, always_fall)]
+    records = [{"network": "alexnet", "train_size": 500, "metrics": m, "train_stable_pct": p}
+               for m, p in ((always_fall, 47.4), (s, 58.0), (always_fall, 41.0))]
     summary = summarize([{**r, "metrics": {k: r["metrics"][k] for k in always_fall}} for r in records])
     assert summary[("alexnet", 500)]["n_one_answer"] == 2
+    assert table2(summary, ["alexnet"], {}, published_results())[0]["train_stable_pct"] == "41.0-58.0"
+    assert rows[0]["train_stable_pct"] == "52.0"
     assert table2(summary, ["alexnet"], {}, published_results())[0]["status"] == \
         "trained, but 2 of 3 model(s) give one answer to every test image"
 
