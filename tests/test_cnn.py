@@ -234,8 +234,10 @@ def test_two_ray_train_workers_train_the_one_workers_network(data_root):
     torch.set_num_threads(1)
     plain, _ = fit(spec, TrainStream(make_source(dataset_files(cfg, "train"), subset_indices(1000, 200, cfg.seed, 0)),
                                      32, 32, spec.seed_parts, True))
-    for k, v in plain.state_dict().items():  # the README's claim: within 1.5e-8 (float32 sums split in two)
-        assert torch.allclose(v, rec["weights"][k], rtol=0, atol=1e-7), (k, (v - rec["weights"][k]).abs().max())
+    # the README: 1.5e-8 measured here; 1e-7 allowed, since float32 sums split in two round by the CPU
+    worst = max(float((v - rec["weights"][k]).abs().max()) for k, v in plain.state_dict().items())
+    print(f"two workers vs one: largest weight difference {worst:.3g}")
+    assert worst <= 1e-7, worst
 
 
 # ------------------------------------------------------------------ the sweep flow

@@ -43,14 +43,26 @@ def test_schedule_pieces_run_the_grid_sweep_tagged_as_scheduled():
     config_from_argv(keys)
 
 
-def test_the_published_numbers_travel_with_the_code():
-    """conf/ holds the copy every table reads (a Ray job's working directory has no ../shared); it is the
-    reference file, byte for byte, wherever that is present."""
+# sha256 of ../shared/reference/zhang2016_results.json, the reference file the project was given
+REFERENCE_SHA256 = "7bc5e858efe2caeed44110691d9932bfc072d65f1fc326e2783b39c2fb90e176"
+
+
+def test_the_published_numbers_travel_with_the_code(tmp_path, monkeypatch):
+    """conf/ holds the copy every table reads (a Ray job's working directory has no ../shared): the
+    reference file byte for byte (its digest pinned, for a clone without ../shared). PUBLISHED_RESULTS
+    names another file, which is then what is read."""
+    import hashlib
     import json
     from tasks.tables import PUBLISHED, published_results
     assert PUBLISHED.parent == ROOT / "conf"
+    assert hashlib.sha256(PUBLISHED.read_bytes()).hexdigest() == REFERENCE_SHA256
     shared = ROOT.parent / "shared" / "reference" / "zhang2016_results.json"
-    if shared.exists():
-        assert PUBLISHED.read_bytes() == shared.read_bytes()
-    assert published_results() == json.loads(PUBLISHED.read_text())
+    if shared.exists():  # the reference itself, where this clone has it beside it
+        assert hashlib.sha256(shared.read_bytes()).hexdigest() == REFERENCE_SHA256
+    monkeypatch.delenv("PUBLISHED_RESULTS", raising=False)
     assert published_results()["table1_ipe_grid"]["sigma"] == [0, 0.05, 0.1, 0.15, 0.2]
+    other = json.loads(PUBLISHED.read_text())
+    other["table1_ipe_grid"]["accuracy"][0][0] = 12.3
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    monkeypatch.setenv("PUBLISHED_RESULTS", str(tmp_path / "other.json"))
+    assert published_results() == other

@@ -108,6 +108,14 @@ def test_blocks_are_saturated_and_background_is_grey(renderer):
     assert np.mean(sat[mask] > 60) > 0.97 and np.mean(sat[~mask] < 30) > 0.99
 
 
+def _edge_band(labels: np.ndarray) -> np.ndarray:
+    """Pixels with a neighbour (8-neighbourhood) of another field label: both sides of every edge."""
+    pad = np.pad(labels, 1, mode="edge")
+    h, w = labels.shape
+    return np.any([pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] != labels for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
+                  axis=0)
+
+
 @pytest.mark.parametrize("walls", [True, False])
 def test_painted_field_matches_tinyrenderer_drawing_it(walls):
     """The field is painted, not drawn (ipe/render.py): against TinyRenderer drawing real field bodies,
@@ -123,8 +131,10 @@ def test_painted_field_matches_tinyrenderer_drawing_it(walls):
                 for cam, size in [(s["camera"], 256)] + [(v, 128) for v in fixed_views(45.0)]:
                     a = painted.render(s["block_x"], s["block_y"], cam, size)
                     b = drawn.render(s["block_x"], s["block_y"], cam, size)
-                    assert (a != b).any(axis=-1).mean() < 0.01
-                    labels_seen |= set(np.unique(field_labels(cam, size, size, walls)).tolist())
+                    diff = (a != b).any(axis=-1)
+                    labels = field_labels(cam, size, size, walls)
+                    assert diff.mean() < 0.01 and not (diff & ~_edge_band(labels)).any()
+                    labels_seen |= set(np.unique(labels).tolist())
         assert {0, 1} <= labels_seen and (labels_seen > {0, 1}) == walls  # sky, floor, and walls when built
 
 

@@ -1,6 +1,9 @@
 """Atomic files under the data root: complete under their final name, readable like any other file."""
 import os
 import stat
+import subprocess
+import sys
+from pathlib import Path
 
 import pyarrow as pa
 import pytest
@@ -12,22 +15,33 @@ def _mode(p):
     return stat.S_IMODE(p.stat().st_mode)
 
 
-def test_every_writer_leaves_a_whole_file_with_the_usual_mode(tmp_path):
-    mask = os.umask(0o022)
-    try:
-        # the module read the umask at import; files made here must follow what a plain open() would give
-        plain = tmp_path / "plain.txt"
-        plain.write_text("x")
-        paths = [store.write_parquet(pa.table({"a": [1, 2]}), tmp_path / "t.parquet"),
-                 store.write_json({"b": [1]}, tmp_path / "sub" / "m.json"),
-                 store.write_text("hello", tmp_path / "r.md"),
-                 store.write_bytes(b"\x89PNG", tmp_path / "f.png")]
-    finally:
-        os.umask(mask)
+WRITE_ALL = """
+import sys
+from pathlib import Path
+import pyarrow as pa
+from tasks import store
+d = Path(sys.argv[1])
+(d / "plain.txt").write_text("x")
+store.write_parquet(pa.table({"a": [1, 2]}), d / "t.parquet")
+store.write_json({"b": [1]}, d / "sub" / "m.json")
+store.write_text("hello", d / "r.md")
+store.write_bytes(b"PNG", d / "f.png")
+"""
+
+
+@pytest.mark.parametrize("umask", ["022", "027"])
+def test_every_writer_leaves_a_whole_file_with_the_usual_mode(tmp_path, umask):
+    """Under the process's umask, each writer's file gets the mode a plain open() gives (not mkstemp's
+    0600: others on a shared root can read it). The module reads the umask at import, so each umask
+    runs in a fresh interpreter."""
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run(["sh", "-c", f'umask {umask} && exec "$0" -c "$1" "$2"', sys.executable, WRITE_ALL, str(tmp_path)],
+                   cwd=root, check=True, env={**os.environ, "PYTHONPATH": str(root)})
+    paths = [tmp_path / "t.parquet", tmp_path / "sub" / "m.json", tmp_path / "r.md", tmp_path / "f.png"]
+    plain = _mode(tmp_path / "plain.txt")
+    assert plain == 0o666 & ~int(umask, 8)
     for p in paths:
-        assert _mode(p) == 0o666 & ~store._UMASK, p  # not mkstemp's 0600: others on a shared root can read it
-    if store._UMASK == 0o022:
-        assert _mode(paths[0]) == _mode(plain) == 0o644
+        assert _mode(p) == plain, p
     assert store.read_json(paths[1]) == {"b": [1]} and paths[2].read_text() == "hello"
     assert not list(tmp_path.rglob(".*.tmp"))
 

@@ -61,6 +61,38 @@ def test_sigterm_ends_the_run_killed(tmp_path):
         with flow_run(cfg, "sigterm") as run:
             raise RuntimeError("a bug")
     assert MlflowClient(tracking_uri(cfg)).get_run(run.run_id).info.status == "FAILED"
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C
+        with flow_run(cfg, "sigterm") as run:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+    assert MlflowClient(tracking_uri(cfg)).get_run(run.run_id).info.status == "KILLED"
+
+
+def test_the_store_and_the_rerun_comparison_follow_their_inputs(tmp_path, monkeypatch):
+    """MLFLOW_TRACKING_URI chooses the store when tracking.uri is unset; a run is compared only with an
+    earlier one of the same config and the same human-response file (its content, tagged)."""
+    store_uri = f"sqlite:///{tmp_path / 'elsewhere.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store_uri)
+    cfg = config_from_argv([f"data_root={tmp_path / 'data'}"])
+    assert tracking_uri(cfg) == store_uri and tracking_uri(
+        config_from_argv([f"data_root={tmp_path}", f"tracking.uri=sqlite:///{tmp_path / 'x.db'}"])) != store_uri
+    with flow_run(cfg, "compare") as first:
+        assert first.previous_run() is None
+    assert first.tags["human_responses_digest"] == "none"
+    assert MlflowClient(store_uri).get_run(first.run_id).data.tags["human_responses_digest"] == "none"
+    assert not (tmp_path / "data" / "mlflow.db").exists()
+    with flow_run(cfg, "compare") as second:
+        assert second.previous_run().info.run_id == first.run_id
+    answers = tmp_path / "data" / "human" / "human_responses.csv"
+    answers.parent.mkdir(parents=True)
+    answers.write_text("scene_id,n_responses,n_fall\ntest-000000,10,3\n")
+    with flow_run(cfg, "compare") as with_humans:
+        assert with_humans.tags["human_responses_digest"] not in ("none", "")
+        assert with_humans.previous_run() is None  # other human data: not the same inputs
+    answers.write_text("scene_id,n_responses,n_fall\ntest-000000,20,13\n")
+    with flow_run(cfg, "compare") as other_humans:
+        assert other_humans.tags["human_responses_digest"] != with_humans.tags["human_responses_digest"]
+        assert other_humans.previous_run() is None
 
 
 def test_sigterm_while_the_driver_waits_on_ray_ends_the_run_killed(tmp_path, ray_session):
