@@ -86,7 +86,9 @@ class AlexNet(nn.Module):
 
 def load_pretrained(model: AlexNet, state: dict) -> list[str]:
     """Copy an ImageNet AlexNet state dict into `model`, all but the replaced head. Every other key must be
-    present with the right shape (a wrong file fails loudly). Returns the keys loaded."""
+    present with the right shape and finite float values (a wrong file fails loudly). Returns the keys
+    loaded. Fine-tuning then trains every layer (our choice; the paper does not say), the new head from
+    torch's default initialisation."""
     own = model.state_dict()
     wanted = [k for k in own if k not in REPLACED]
     missing = [k for k in wanted if k not in state]
@@ -96,6 +98,10 @@ def load_pretrained(model: AlexNet, state: dict) -> list[str]:
     if bad:
         raise ValueError(f"pretrained weight {bad[0]!r} has shape {tuple(state[bad[0]].shape)}, "
                          f"AlexNet needs {tuple(own[bad[0]].shape)}")
+    # a corrupt file would otherwise load, and fail as a diverged training after the stimuli are made
+    bad = [k for k in wanted if not (state[k].is_floating_point() and bool(torch.isfinite(state[k]).all()))]
+    if bad:
+        raise ValueError(f"pretrained weight {bad[0]!r} is not all finite floating-point numbers")
     model.load_state_dict({k: state[k] for k in wanted}, strict=False)
     return wanted
 

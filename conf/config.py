@@ -36,8 +36,9 @@ class ConfigError(ValueError):
     """A bad key or value; the message names the key and what is allowed."""
 
 
-def _f(default, help, *, min=None, max=None, choices=None, min_exclusive=False):
-    meta = {"help": help, "min": min, "max": max, "choices": choices, "min_exclusive": min_exclusive}
+def _f(default, help, *, min=None, max=None, choices=None, min_exclusive=False, max_exclusive=False):
+    meta = {"help": help, "min": min, "max": max, "choices": choices, "min_exclusive": min_exclusive,
+            "max_exclusive": max_exclusive}
     if isinstance(default, (list, dict)):
         raise TypeError("use tuples for sequence defaults (frozen config)")
     return field(default=default, metadata=meta)
@@ -166,8 +167,8 @@ class CnnConf:
                            min_exclusive=True)
     lr_finetune: float = _f(0.01, "SGD learning rate, fine-tuning pretrained AlexNet (the paper's)", min=0.0,
                             min_exclusive=True)
-    momentum: float = _f(0.9, "SGD momentum (ours: the paper states only SGD and its learning rates)", min=0.0,
-                         max=1.0)
+    momentum: float = _f(0.9, "SGD momentum (ours: the paper states only SGD and its learning rates; 1 would "
+                         "never forget a gradient)", min=0.0, max=1.0, max_exclusive=True)
     weight_decay: float = _f(5e-4, "SGD weight decay (L2; ours, the paper states none)", min=0.0)
     lr_schedule: str = _f("constant", "learning rate after the warmup: constant (the paper states no schedule), "
                           "or a half cosine from the lr to 0 over the training", choices=("constant", "cosine"))
@@ -317,11 +318,14 @@ def _check_scalar(key: str, value, typ, meta: dict):
             raise ConfigError(f"{key}: expected a string, got {value!r}")
         value = str(value)
     lo, hi = meta.get("min"), meta.get("max")
+    lo_op = ">" if meta.get("min_exclusive") else ">="
+    hi_op = "<" if meta.get("max_exclusive") else "<="
     if lo is not None and (value < lo or (meta.get("min_exclusive") and value == lo)):
-        op = ">" if meta.get("min_exclusive") else ">="
-        raise ConfigError(f"{key}: must be {op} {lo}" + (f" and <= {hi}" if hi is not None else "") + f", got {value!r}")
-    if hi is not None and value > hi:
-        raise ConfigError(f"{key}: must be <= {hi}" + (f" and >= {lo}" if lo is not None else "") + f", got {value!r}")
+        raise ConfigError(f"{key}: must be {lo_op} {lo}" + (f" and {hi_op} {hi}" if hi is not None else "")
+                          + f", got {value!r}")
+    if hi is not None and (value > hi or (meta.get("max_exclusive") and value == hi)):
+        raise ConfigError(f"{key}: must be {hi_op} {hi}" + (f" and {lo_op} {lo}" if lo is not None else "")
+                          + f", got {value!r}")
     choices = meta.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"{key}: {value!r} is not allowed; choose from {', '.join(map(str, choices))}")

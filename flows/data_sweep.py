@@ -15,7 +15,8 @@ DATA_ROOT/reports/data_sweep/<config digest>/ (predictions.parquet, table2_cnn.*
 figure4.png, summary.json); the MLflow parent run has one child per training (and per network not run,
 with why).
 
-Training, as the paper states: SGD, lr 0.01 (LeNet, fine-tuning) and 0.2 (AlexNet from scratch). Our choices,
+Training, as the paper states: SGD, lr 0.01 (LeNet, fine-tuning every layer of the pretrained AlexNet under
+a new two-way head) and 0.2 (AlexNet from scratch). Our choices,
 all in cnn.* and logged as params: momentum 0.9, weight decay 5e-4, cross-entropy on two outputs; a
 linear lr warmup (cnn.warmup_steps) and gradient-norm clipping (cnn.clip_norm, the clipped fraction of
 steps is logged per epoch) so that lr 0.2 does not diverge (a NaN loss stops the training with an error,

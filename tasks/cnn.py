@@ -85,7 +85,8 @@ def pretrained_status(cfg: Config) -> str | None:
     if not path:
         return "not run: cnn.pretrained_weights is '' (no ImageNet AlexNet weights file given; nothing is downloaded)"
     if not Path(path).is_file():
-        raise ConfigError(f"cnn.pretrained_weights: {path} does not exist (a torchvision-format AlexNet state "
+        why = "is not a file" if Path(path).exists() else "does not exist"
+        raise ConfigError(f"cnn.pretrained_weights: {path} {why} (a torchvision-format AlexNet state "
                           "dict; nothing is downloaded; '' skips the pretrained AlexNet)")
     try:
         load_pretrained(AlexNet(), read_weights(path))

@@ -76,6 +76,13 @@ def test_alexnet_loads_a_torchvision_state_dict_but_its_head(tmp_path):
     torch.save({"features.0.weight": torch.zeros(1)}, tmp_path / "bad.pth")
     with pytest.raises(ConfigError, match="cnn.pretrained_weights"):
         tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path / 'bad.pth'}"))
+    with pytest.raises(ConfigError, match=f"cnn.pretrained_weights: {tmp_path} is not a file"):
+        tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path}"))
+    # a corrupt file (a NaN, or integers) is refused before any training, not found as a diverged loss
+    for name, value in (("nan", torch.full((4096,), float("nan"))), ("int", torch.zeros(4096, dtype=torch.int64))):
+        torch.save(dict(imagenet, **{"classifier.4.bias": value}), tmp_path / f"{name}.pth")
+        with pytest.raises(ConfigError, match="'classifier.4.bias' is not all finite floating-point"):
+            tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path / name}.pth"))
     assert LeNet(64)(torch.zeros(2, 3, 64, 64)).shape == (2, 2)
 
 

@@ -42,6 +42,7 @@ def test_overrides_dotted_keys_and_lists():
     ("stimuli.n_test=2.5", ["stimuli.n_test", "integer"]),
     ("grid.sigma=[0,-0.1]", ["grid.sigma[1]", ">= 0"]),
     ("physics.restitution=1.5", ["physics.restitution", "<= 1"]),
+    ("cnn.momentum=1", ["cnn.momentum", "< 1.0", ">= 0.0"]),
     ("stimuli.datasets=[test,tset]", ["stimuli.datasets[1]", "'tset'", "boundary_vi1"]),
     ("profile=huge", ["profile", "laptop, paper"]),
     ("render.shadows=maybe", ["render.shadows", "true or false"]),
