@@ -61,10 +61,9 @@ def test_sigterm_ends_the_run_killed(tmp_path):
         with flow_run(cfg, "sigterm") as run:
             raise RuntimeError("a bug")
     assert MlflowClient(tracking_uri(cfg)).get_run(run.run_id).info.status == "FAILED"
-    with pytest.raises(KeyboardInterrupt):  # Ctrl-C
-        with flow_run(cfg, "sigterm") as run:
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(5)
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C, as Python's own SIGINT handler raises it (in the suite
+        with flow_run(cfg, "sigterm") as run:  # another test's Ray Train may hold SIGINT)
+            raise KeyboardInterrupt
     assert MlflowClient(tracking_uri(cfg)).get_run(run.run_id).info.status == "KILLED"
 
 
