@@ -37,7 +37,6 @@ def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted:
     w.writerow(HEADER)
     w.writerows(rows)
     text = out.getvalue()
-    store.write_text(text, responses)
 
     n_groups = len(design.groups)
     valid = Counter(s["group"] for s, (_, _, reason) in zip(sessions, judged) if reason is None)
@@ -53,7 +52,11 @@ def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted:
         "groups_complete": sum(valid[g] >= wanted for g in range(n_groups)), "n_groups": n_groups,
         "n_scenes": len(rows), "n_scenes_judged": sum(n > 0 for _, n, _ in rows),
     }
+    # The summary first: an export killed between the two writes leaves a summary whose sha256 is not the
+    # file's, which the analyses refuse (run the export again). The other order left a new file beside no
+    # summary (a first export), taken as it is, unchecked against the towers shown.
     store.write_json(summary, summary_path(responses))
+    store.write_text(text, responses)
     return summary
 
 

@@ -7,6 +7,7 @@ import textwrap
 import numpy as np
 import pytest
 
+from conf import config_from_argv
 from tasks.human_design import Design
 from tasks.human_export import export_responses, summary_path
 from tasks.responses import read_responses
@@ -206,6 +207,36 @@ def test_exclusions_and_export(tmp_path):
     g = rs.sessions()[0]["group"]
     for sid, n, k in rows:
         assert (n, k) == ((1, int(int(sid[-1]) % 2 == 0)) if sid in d.groups[g] else (0, 0))
+
+
+def test_an_export_killed_between_its_writes_leaves_a_file_the_analyses_refuse(tmp_path, monkeypatch):
+    """The summary (with the CSV's sha256) is written before the CSV: killed in between, a first export
+    leaves no CSV, and a re-export an old CSV that its new summary does not describe."""
+    from conf import ConfigError
+    from tasks import human_export
+    from tasks.responses import _check_same_towers
+    d = toy_design()
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    run_group(rs, d, "good", fall=lambda t: int(t[-1]) % 2 == 0)
+    out = tmp_path / "human.csv"
+    real = human_export.store.write_text
+
+    def killed(text, path):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(human_export.store, "write_text", killed)
+    with pytest.raises(KeyboardInterrupt):
+        export_responses(rs, d, out, wanted=80)
+    assert summary_path(out).exists() and not out.exists()
+    monkeypatch.setattr(human_export.store, "write_text", real)
+    export_responses(rs, d, out, wanted=80)
+    cfg = config_from_argv([f"data_root={tmp_path}", f"human.responses={out}"])
+    _check_same_towers(cfg, out)  # a whole export is taken
+    run_group(rs, d, "later", fall=lambda t: True)
+    monkeypatch.setattr(human_export.store, "write_text", killed)
+    with pytest.raises(KeyboardInterrupt):
+        export_responses(rs, d, out, wanted=80)
+    with pytest.raises(ConfigError, match="describes another version of human.csv"):
+        _check_same_towers(cfg, out)
 
 
 def test_another_design_is_refused(tmp_path):

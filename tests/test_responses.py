@@ -78,7 +78,7 @@ def test_an_export_of_other_images_is_refused(tmp_path):
 
 
 def test_a_summary_of_another_version_of_the_file_is_refused(tmp_path):
-    """The export writes the CSV, then its summary with the CSV's sha256: a kill between the two (or an
+    """The export writes the summary with the CSV's sha256, then the CSV: a kill between the two (or an
     edit of the CSV) leaves a summary that does not describe the file, which the analyses refuse."""
     import hashlib
     import json
