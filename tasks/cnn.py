@@ -10,6 +10,7 @@ driver under DATA_ROOT/cnn/trials/ and is reused as is. Workers never log to MLf
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -244,6 +245,29 @@ def evaluate_into(model, eval_files: dict, image_size: int, device, folder: Path
     pq.write_table(pa.table(cols), folder / "predictions.parquet")
 
 
+SNAPSHOT = "checkpoint_manager_snapshot.json"  # Ray Train's list of a run's checkpoints, read to resume it
+
+
+def resume_problem(folder: Path) -> str | None:
+    """Why Ray Train cannot resume the run stored in `folder`; None when it can or there is nothing to
+    resume. Ray rewrites its snapshot in place (no rename), so a kill can leave it cut short, and a
+    cleanup stopped half way can leave it naming a deleted checkpoint; Ray refuses a snapshot of another
+    Ray version too. Each would fail every later fit under the run's name, so every later sweep."""
+    snap = folder / SNAPSHOT
+    if not snap.exists():
+        return None
+    try:
+        state = json.loads(snap.read_text())
+        names = [r["checkpoint_dir_name"] for r in state["checkpoint_results"]]
+        version = state.get("ray_version")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"its {SNAPSHOT} is unreadable ({type(e).__name__}: {e})"
+    if version != ray.__version__:
+        return f"it was saved by Ray {version}, and this is Ray {ray.__version__}"
+    gone = [n for n in names if not (folder / n / "state.pt").is_file()]
+    return f"its checkpoint {gone[0]} is gone" if gone else None
+
+
 def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -> dict:
     """Fit (or resume) one training with a TorchTrainer; returns its record (without MLflow)."""
     spec = train_spec(cfg, t)
@@ -262,6 +286,13 @@ def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -
     # callbacks. Set in the driver (Ray Train propagates the first to its controller); a user's value wins.
     for var in ("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", "RAY_TRAIN_METRICS_ENABLED"):
         os.environ.setdefault(var, "0")
+    folder = cnn_dir(cfg) / "ray" / name
+    why = resume_problem(folder)
+    if why:  # start again: the same numbers as a resumed training, only later
+        aside = folder.with_name(folder.name + ".unusable")
+        shutil.rmtree(aside, ignore_errors=True)
+        folder.rename(aside)
+        print(f"{t.key}: cannot resume the stored training ({why}); training from the start (kept in {aside})")
     trainer = ray.train.torch.TorchTrainer(
         train_loop, train_loop_config=config,
         scaling_config=ray.train.ScalingConfig(num_workers=cfg.cnn.num_workers, use_gpu=gpu,
@@ -302,7 +333,8 @@ def record_trial(cfg: Config, rec: dict) -> dict:
             "spec": rec["spec"].as_params(), "history": rec["history"], "fit_seconds": rec["fit_seconds"],
             "train_stable_pct": rec["train_stable_pct"], "metrics": trial_metrics(table)}
     store.write_json(meta, meta_path)
-    if not cfg.cnn.keep_checkpoints:
+    if not cfg.cnn.keep_checkpoints:  # the snapshot first: a removal stopped half way leaves none to trust
+        (rec["storage"] / SNAPSHOT).unlink(missing_ok=True)
         shutil.rmtree(rec["storage"], ignore_errors=True)
     return meta
 

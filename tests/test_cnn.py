@@ -228,6 +228,34 @@ def test_ray_train_resumes_from_its_checkpoint(data_root):
         assert torch.equal(v, rec["weights"][k]), k
 
 
+def test_a_damaged_ray_train_run_is_trained_again_not_resumed(data_root):
+    """Ray Train rewrites its checkpoint snapshot in place: a kill can leave it cut short, and a cleanup
+    stopped half way can leave it naming a deleted checkpoint, and Ray then refuses the run for ever. Such
+    a run is moved aside and trained from the start, to the numbers of an undamaged one."""
+    import shutil
+    cfg = cfg_for(data_root, "cnn.sizes=[200]", "cnn.lenet_size=32", "cnn.epochs=2", "cnn.min_steps=0",
+                  "cnn.warmup_steps=5", "cnn.batch_size=32", "cnn.keep_checkpoints=true")
+    t = tcnn.Trial("lenet", 200, 0)
+    first = tcnn.fit_trial(cfg, t, gpu=False, stop_after=0)
+    folder = first["storage"]
+    snapshot = folder / tcnn.SNAPSHOT
+    assert tcnn.resume_problem(folder) is None and tcnn.resume_problem(folder.parent / "none") is None
+    good = snapshot.read_text()
+    checkpoint = json.loads(good)["checkpoint_results"][0]["checkpoint_dir_name"]
+    snapshot.write_text(good[:len(good) // 2])
+    assert "unreadable" in tcnn.resume_problem(folder)
+    snapshot.write_text(json.dumps({**json.loads(good), "ray_version": "2.0.0"}))
+    assert "Ray 2.0.0" in tcnn.resume_problem(folder)
+    snapshot.write_text(good)
+    shutil.rmtree(folder / checkpoint)
+    assert f"checkpoint {checkpoint} is gone" in tcnn.resume_problem(folder)
+    rec = tcnn.fit_trial(cfg, t, gpu=False)  # Ray itself: CheckpointManagerInitializationError
+    assert [h["epoch"] for h in rec["history"]] == [0, 1] and (folder.parent / f"{folder.name}.unusable").is_dir()
+    assert rec["history"][0]["train_loss"] == first["history"][0]["train_loss"]  # trained again, the same
+    for k, v in first["weights"].items():  # epoch 0's weights differ from the end's: a real second epoch
+        assert not torch.equal(v, rec["weights"][k]) or k.endswith("num_batches_tracked")
+
+
 def test_two_ray_train_workers_train_the_one_workers_network(data_root):
     """Two data-parallel workers (DDP over gloo) share every batch: the same steps, schedule and data as
     one worker, so LeNet (no dropout) ends where a plain single-worker loop does, to float rounding of the
