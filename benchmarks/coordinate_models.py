@@ -1,7 +1,7 @@
 """Can a Bullet setting make maximal coordinates fall as pybullet's default multibodies do?
 
 bench_physics.py finds the two coordinate models agree run for run unforced and under weak forces but
-not under the calibrated force (94%), which is what keeps maximal coordinates, half the cost of a step,
+not under the calibrated force (94%), which is what keeps maximal coordinates, 1.6x cheaper a step,
 from counting as a lever at 99.5%. This script runs the same towers, noise and force directions with
 multibodies at pybullet's defaults (the reference) and with maximal coordinates under each setting
 below, all 200 steps from a fresh world, and prints the share of runs whose fall agrees with the

@@ -100,13 +100,14 @@ class PhysicsConf:
     force_scale: float = _f(461.0, "Newtons per unit of phi. 461 was fitted to Table 1 by flows/calibrate.py "
                             "(docs/calibration.md); 1 = the paper read literally (every grid shows both)",
                             min=0.0, min_exclusive=True)
-    force_per_block: bool = _f(True, "Experiment 4: scale the force by (number of blocks / 4)")
+    force_per_block: bool = _f(True, "scale the force by (number of blocks / 4) of the run's tower, in every "
+                                "experiment (the paper states it for Experiment 4; four blocks: x1)")
     fall_threshold: float = _f(0.2, "a run is a fall if the top block's height changed by more than this, m", min=0.0)
     move_threshold: float = _f(0.1, "a block moved if its centre travelled more than this, m (graded response)", min=0.0)
     n_runs: int = _f(20, "noisy simulations per scene and (sigma, phi)", min=1)
     early_stop: bool = _f(True, "end a run once its fall is decided (the graded response may "
-                           "differ from a full run's by a block in a few % of runs)")
-    maximal_coordinates: bool = _f(True, "Bullet rigid bodies (like the paper's ODE), 2x cheaper a step; false = "
+                           "differ from a full run's by a block: 1.2% of the benchmark's runs)")
+    maximal_coordinates: bool = _f(True, "Bullet rigid bodies (like the paper's ODE), 1.6x cheaper a step; false = "
                                    "pybullet's default multibodies (see benchmarks/results/physics.json)")
     scenes_per_task: int = _f(25, "scenes per Ray task in the sigma x phi sweep (each task runs every cell)",
                               min=1)
@@ -172,9 +173,9 @@ class CnnConf:
     weight_decay: float = _f(5e-4, "SGD weight decay (L2; ours, the paper states none)", min=0.0)
     lr_schedule: str = _f("constant", "learning rate after the warmup: constant (the paper states no schedule), "
                           "or a half cosine from the lr to 0 over the training", choices=("constant", "cosine"))
-    warmup_steps: int = _f(500, "linear learning-rate warmup, steps (keeps AlexNet's lr 0.2 from diverging)",
+    warmup_steps: int = _f(500, "linear learning-rate warmup, steps (ours: keeps AlexNet's lr 0.2 from diverging)",
                            min=0)
-    clip_norm: float = _f(5.0, "clip the gradient norm to this (0 = off)", min=0.0)
+    clip_norm: float = _f(5.0, "clip the gradient norm to this (ours; 0 = off)", min=0.0)
     augment: bool = _f(True, "random left-right mirroring of training images (stability is mirror-invariant; "
                          "ours, not the paper's)")
     pretrained_weights: str = _f("", "torchvision-format ImageNet AlexNet state dict (.pth); '' = pretrained "

@@ -1,5 +1,6 @@
 """Fit the force scale (Newtons per unit of phi) so that the IPE's accuracy grid matches Table 1.
 
+Usage:
     python flows/calibrate.py [profile=laptop] [data_root=DIR] [key=value ...] [--lo=30] [--hi=3000]
                               [--coarse=6] [--refine=4] [--model=ipe_perfect|ipe]
 
@@ -18,8 +19,9 @@ scale's grid (and the fitted one's, given exactly that physics.force_scale).
 
 Note: Table 1's sigma = 0 row is not 100% at phi = 0 because the paper's IPE simulated *inferred*
 geometry (Bayesian vision); with perfect perception ours is ~100% there. That gap is reported, not tuned.
-For Experiment 4 the force also scales with the tower: phi * force_scale * n_blocks / 4
-(physics.force_per_block), n_blocks of the tower each run starts from.
+In every experiment the force also scales with the tower, as the paper states for Experiment 4:
+phi * force_scale * n_blocks / 4 (physics.force_per_block), n_blocks of the tower each run starts from
+(x1 for the four-block towers of Table 1, unless the full IPE infers another count).
 
 Writes DATA_ROOT/calibration/force_scale.json and .md (atomically) and logs an MLflow run
 (experiment "calibrate") from this driver only.
@@ -220,7 +222,7 @@ def main(argv: list[str]) -> int:
                                "geometry inferred by its Bayesian vision; this fit uses perfect perception, so "
                                "that row's residual is left as it is, not tuned. " if model == "ipe_perfect" else
                                "Fitted on the full IPE, Bayesian vision included, the model of Table 1. ")
-                 + "For Experiment 4 the force is phi * force_scale * n_blocks / 4 (physics.force_per_block)."),
+                 + "In every experiment the force is phi * force_scale * n_blocks / 4 (physics.force_per_block)."),
     }
     out = Path(cfg.data_root) / "calibration"
     js = store.write_json(result, out / "force_scale.json")

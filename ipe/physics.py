@@ -18,7 +18,7 @@ fresh world; before the stack had to stand, about 1 run in 2,400 tipping slowly 
 The graded response can still differ in about 1% of runs, by a block: one at rest when the run stops
 may be hit later by a tumbling one (the benchmark measures it; physics.early_stop=false runs every
 step).
-Maximal coordinates (Bullet's rigid bodies, the model of the paper's ODE) halve the cost of a step;
+Maximal coordinates (Bullet's rigid bodies, the model of the paper's ODE) cost 1.6x less a step;
 they agree with pybullet's default multibodies unforced and under weak forces, but not run for run
 under forces that shove the tower around (the benchmark reports both; physics.maximal_coordinates
 chooses). Solver settings are Bullet's defaults: fewer iterations change outcomes.
@@ -109,7 +109,7 @@ class PhysicsParams:
         return 0.5 * self.friction * self.density * self.block_size ** 3 * self.gravity
 
     def force_newtons(self, phi: float, n_blocks: int) -> float:
-        """phi * force_scale N; for Experiment 4 (force_per_block) times n_blocks / 4 of the run's tower."""
+        """phi * force_scale N; with force_per_block (every experiment) times n_blocks / 4 of the run's tower."""
         scale = n_blocks / 4.0 if self.force_per_block else 1.0
         return phi * self.force_scale * scale
 
