@@ -1,5 +1,32 @@
 """Small pieces several test modules share."""
 import socket
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+# Debian's chromium, driven by Playwright (never `playwright install`, which downloads a browser)
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+@contextmanager
+def chromium():
+    """A real headless browser; a missing chromium or Playwright fails the test, never skips it."""
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium); "
+                    "this test needs a real browser")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.fail(f"playwright is missing: pip install -e '.[test]' (never `playwright install`: we use {CHROMIUM})")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
 
 # A grid sweep small enough for a test (6 scenes, a 2 x 2 grid, 3 runs, 300 MH steps) that still runs
 # every stage: stimuli, vision, both IPEs under both force readings.

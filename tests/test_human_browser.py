@@ -21,15 +21,12 @@ from tasks.responses import tower_digests
 from tasks.responses import read_responses
 from tasks.human_store import ResponseStore
 from tasks.stimuli import ensure_datasets, read_dataset
-from helpers import free_port
+from helpers import chromium, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "flows"))
 import human_experiment  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 ADMIN = "test-admin-token-123"
 SMALL = ["stimuli.datasets=[test]", "human.datasets=[test]", "stimuli.n_test=10", "stimuli.chunk_size=10",
          "render.image_size=64", "render.view_size=32", f"human.admin_token={ADMIN}"]
@@ -106,18 +103,9 @@ def test_startup_prints_where_to_go(served):
 
 def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
     cfg, base, _ = served
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium); "
-                    "this end-to-end test needs a real browser")
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        pytest.fail("playwright is missing: pip install -e '.[test]' (never `playwright install`: we use "
-                    f"{CHROMIUM})")
     design, by_key, right = truth(cfg)
     seen = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    with chromium() as browser:
         page = browser.new_page(viewport={"width": 1000, "height": 800})
         errors = []
         page.on("pageerror", lambda e: errors.append(str(e)))
@@ -141,7 +129,6 @@ def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
         page.wait_for_selector("#done:not([hidden])", timeout=10_000)
         code = page.inner_text("#completion-code").strip()
         page.screenshot(path=str(Path(cfg.data_root) / "done.png"))
-        browser.close()
     assert not errors, errors
     assert sorted(seen) == sorted(design.trials(0))  # every trial once
     assert code.startswith("PHYS-") and len(code) == 15

@@ -11,6 +11,7 @@ from mlflow.tracking import MlflowClient
 from conf import config_from_argv
 from tasks.stimuli import ensure_datasets, read_dataset
 from tasks.tracking import tracking_uri
+from helpers import chromium
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "flows"))
@@ -24,6 +25,17 @@ TINY = ["stimuli.n_test=6", "stimuli.n_transfer=4", "stimuli.n_boundary=3", "sti
         "vision.burn_in=100", "vision.anneal_steps=50", "vision.thin=10", "cnn.networks=[lenet,alexnet_pretrained]",
         "cnn.sizes=[20,40]", "cnn.subsets=1", "cnn.epochs=1", "cnn.min_steps=3", "cnn.lenet_size=32",
         "cnn.warmup_steps=1", "cnn.checkpoint_steps=3", "cnn.batch_size=8"]
+
+
+# Each image decoded whole: its size, and whether its last row is drawn (a cut-off PNG still has its
+# header's size, but the rows it lacks stay transparent)
+DECODED = """els => Promise.all(els.map(e => e.decode().then(() => {
+    const c = document.createElement('canvas'); c.width = e.naturalWidth; c.height = e.naturalHeight;
+    const g = c.getContext('2d'); g.drawImage(e, 0, 0);
+    const row = g.getImageData(0, c.height - 1, c.width, 1).data;
+    let opaque = true; for (let i = 3; i < row.length; i += 4) if (row[i] === 0) { opaque = false; break; }
+    return [e.naturalWidth, e.naturalHeight, opaque];
+}, () => [0, 0, false])))"""
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +79,22 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
     page = out["files"]["report_html"].read_text()
     assert page.count("data:image/png;base64,") >= 5  # Table 1, Figure 4, Exp 3, Exp 4, Figure 5
     assert not re.search(r"""src=["'](?!data:)""", page)  # nothing fetched from elsewhere
+    # in a real browser: every figure decodes, and every Markdown table is a table with its rows
+    with chromium() as browser:
+        tab = browser.new_page()
+        errors, requests = [], []
+        tab.on("pageerror", lambda e: errors.append(str(e)))
+        tab.on("request", lambda r: requests.append(r.url))
+        tab.goto(out["files"]["report_html"].resolve().as_uri())
+        sizes = tab.eval_on_selector_all("img", DECODED)
+        rows = tab.eval_on_selector_all("table", "els => els.map(t => t.rows.length)")
+        title = tab.title()
+    md_tables = [len([r for r in block.splitlines() if not re.fullmatch(r"\|(\s*-+\s*\|)+", r)])
+                 for block in re.findall(r"(?m)(?:^\|.*\n?)+", md)]
+    assert len(sizes) == len(links) and all(w > 100 and h > 100 and opaque for w, h, opaque in sizes), sizes
+    assert rows == md_tables, (rows, md_tables)
+    assert not errors and all(u.startswith(("file:", "data:")) for u in requests), (errors, requests)
+    assert title
     client = MlflowClient(tracking_uri(config_from_argv([f"data_root={root}", *TINY])))
     exp = client.get_experiment_by_name("paper")
     runs = client.search_runs([exp.experiment_id], "tags.flow = 'paper'")
