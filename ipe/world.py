@@ -9,9 +9,11 @@ from functools import lru_cache
 
 import numpy as np
 
-from ipe.camera import AZIMUTH_RANGE
-
 PAPER_OFFSET_SD4 = 0.29  # the paper's sd for four blocks
+# Bumped when sample_boundary_tower's rule changes, so that stored boundary sets are not reused across it
+# (2: the critical offset points at a face of the block below; before, at a direction of the stimuli's
+# camera range, most of them diagonal, where a visual instability of 4 is 0.28 m from each face, not 0.1)
+BOUNDARY_RULE = 2
 
 
 def sample_tower(rng: np.random.Generator, n_blocks: int, offset_sd: float) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +45,10 @@ def is_stable(block_x, block_y, size: float = 1.0) -> np.ndarray | bool:
 
 def visual_instability(block_x, block_y) -> np.ndarray | float:
     """Ten times the largest horizontal distance between a block's centre and the centre of mass of the
-    blocks above it (Experiment 3's scale: 4 looks very unstable, 1 barely)."""
+    blocks above it (Experiment 3's scale: 4 looks very unstable, 1 barely). The distance on the x-y
+    plane, as the paper defines it: its scale of 0 to 5 holds towards a face (5 is the edge), and a
+    stable tower whose offset points at a corner reaches 5 sqrt 2. The boundary sets' critical offsets
+    point at a face (sample_boundary_tower), where the two readings agree."""
     d = np.linalg.norm(support_offsets(block_x, block_y), axis=-1).max(axis=-1) * 10.0
     return float(d) if np.ndim(d) == 0 else d
 
@@ -100,15 +105,17 @@ def sample_boundary_tower(rng, n_blocks: int, instability: float, size: float = 
     """A stable tower whose visual instability is exactly `instability` (Experiment 3).
 
     One level, chosen at random, carries the critical offset (length instability/10); the others get
-    offsets of smaller length, so the maximum is the critical one. The critical direction is
-    perpendicular to a stimulus camera azimuth (uniform in 0..pi/2, either side), so that Experiment 3's
-    restricted camera, which sees it side-on, is one of the cameras the CNNs were trained with.
-    Returns (block_x, block_y, critical_direction_radians)."""
+    offsets of smaller length, so the maximum is the critical one. The critical offset points at one of
+    the four faces of the block below (as the barely unstable towers' do), so that instability 4 is 0.1 m
+    from that face's edge: "a pile with a visual instability value 4 looks very unstable" as the paper
+    has it, which a diagonal offset of 0.4 m (0.28 m from each face) does not. Experiment 3's restricted
+    camera sees it side-on from within 15 degrees of an end of the stimuli's azimuth range, a camera the
+    CNNs were trained with. Returns (block_x, block_y, critical_direction_radians)."""
     d = instability / 10.0
     if not 0 < d <= size / 2:
         raise ValueError(f"instability: must be in (0, {5 * size:g}] for a stable tower, got {instability}")
     k = rng.integers(n_blocks - 1)
-    angle = (rng.uniform(*AZIMUTH_RANGE) + rng.choice([-1.0, 1.0]) * np.pi / 2) % (2 * np.pi)
+    angle = rng.integers(4) * np.pi / 2
     lengths = d * np.sqrt(rng.uniform(0.0, 0.9, size=n_blocks - 1))  # uniform over a disc inside radius d
     angles = rng.uniform(0.0, 2 * np.pi, size=n_blocks - 1)
     lengths[k], angles[k] = d, angle

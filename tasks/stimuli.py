@@ -21,6 +21,7 @@ from conf.config import RenderConf
 from ipe.camera import RESTRICTED_RULE, CameraDistribution, fixed_views
 from ipe.render import RENDERER_VERSION, TowerRenderer, encode_png
 from ipe.scenes import DatasetSpec, experiment_specs, make_scene
+from ipe.world import BOUNDARY_RULE
 from tasks import store
 
 SCHEMA_VERSION = 1
@@ -58,8 +59,8 @@ def towers_recipe(cfg: Config, spec: DatasetSpec) -> dict:
     random stream); the number of scenes is left out, so a set can grow."""
     recipe = {"schema": SCHEMA_VERSION, "seed": cfg.seed, "world": dataclasses.asdict(cfg.world),
               "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
-    if spec.kind == "boundary":  # its critical directions follow the restricted camera's rule
-        recipe["restricted_rule"] = RESTRICTED_RULE
+    if spec.kind == "boundary":  # how its critical offsets are drawn
+        recipe["boundary_rule"] = BOUNDARY_RULE
     return recipe
 
 

@@ -71,11 +71,18 @@ def test_support_offsets_invert():
 
 @pytest.mark.parametrize("vi", [1, 2, 3, 4])
 def test_boundary_towers_are_stable_with_exact_instability(vi):
+    """Exactly vi/10 m on the x-y plane (the paper's definition), towards a face of the block below: so
+    also vi/10 m along an axis, and (5 - vi)/10 m from that face's edge. All four faces are used."""
     rng = rng_for("test", "boundary", vi)
+    faces = set()
     for _ in range(200):
-        bx, by, _ = sample_boundary_tower(rng, 4, float(vi))
+        bx, by, critical = sample_boundary_tower(rng, 4, float(vi))
         assert is_stable(bx, by)
         assert visual_instability(bx, by) == pytest.approx(vi, abs=1e-9)
+        assert np.abs(support_offsets(bx, by)).max() * 10 == pytest.approx(vi, abs=1e-9)
+        faces.add(round(float(critical) / (np.pi / 2)) % 4)
+        assert critical == pytest.approx(round(float(critical) / (np.pi / 2)) * np.pi / 2, abs=1e-12)
+    assert faces == {0, 1, 2, 3}
     with pytest.raises(ValueError, match="instability"):
         sample_boundary_tower(rng, 4, 6.0)
 
