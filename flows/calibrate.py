@@ -56,6 +56,7 @@ GOLDEN = (math.sqrt(5) - 1) / 2
 def log_to_mlflow(cfg, result: dict, artifacts: list[Path]) -> str:
     """One MLflow run (experiment 'calibrate', from this driver only): the fit, per-cell residuals, files."""
     with flow_run(cfg, "calibrate") as run:
+        run.log_datasets(["test"])
         metrics = {"force_scale": result["force_scale"], "loss": result["loss"], "rmse": result["rmse"],
                    "loss_literal": result["loss_literal"]}
         for cell in result["cells"]:

@@ -57,6 +57,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     ensure_datasets(cfg, ["train", *cnn.EVAL_SETS])
     with flow_run(cfg, "data_sweep") as run:
+        run.log_datasets(["train", *cnn.EVAL_SETS])
         sweep = cnn.run_sweep(cfg, run)
         paths = cnn.write_reports(cfg, sweep, published_results())
         for p in paths.values():

@@ -63,6 +63,7 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     # the recipe the set was made by, and what its files hold (the images and towers the models read)
     run.set_tags({f"input.{DATASET}": dataset_fingerprint(cfg, DATASET), "n_scenes": len(stable),
                   f"input.{DATASET}.content": store.table_digest(dataset, ["scene_id"])})
+    run.log_datasets([DATASET])
     timings["stimuli_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

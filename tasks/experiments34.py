@@ -171,6 +171,7 @@ def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     towers that look stable."""
     counts: list[str] = []
     rows, ipe_table = _ipe_and_human_rows(cfg, BOUNDARY_SETS, progress, counts)
+    run.log_datasets(BOUNDARY_SETS)
     cnn, missing = cnn_predictions(cfg)
     unstable_rows = []
     if cnn is not None:
@@ -204,6 +205,7 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     """Experiment 4: Table 3, the 3-, 4- and 5-block test sets."""
     counts: list[str] = []
     rows, ipe_table = _ipe_and_human_rows(cfg, TRANSFER_SETS, progress, counts)
+    run.log_datasets(TRANSFER_SETS)
     cnn, missing = cnn_predictions(cfg)
     if cnn is not None:
         rows += _cnn_rows(cnn, TRANSFER_SETS, _sizes_shown)

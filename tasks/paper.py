@@ -94,6 +94,7 @@ def run_paper(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     timings["experiment1_s"] = time.perf_counter() - t0
     t = time.perf_counter()
     ensure_datasets(cfg, ["train", *cnn.EVAL_SETS], progress=progress)
+    run.log_datasets(["train", *cnn.EVAL_SETS])
     sweep = cnn.run_sweep(cfg, run)
     cnn_files = cnn.write_reports(cfg, sweep, published_results())
     timings["experiment2_s"] = time.perf_counter() - t

@@ -13,7 +13,7 @@ import threading
 import time
 from pathlib import Path
 
-from mlflow.entities import Metric, Param, RunTag
+from mlflow.entities import Dataset, DatasetInput, InputTag, Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from conf import Config
@@ -106,6 +106,7 @@ class FlowRun:
         self.cfg, self.flow, self._extra_tags = cfg, flow, tags or {}
         self.client = MlflowClient(tracking_uri(cfg))
         self._signal = None
+        self._inputs: set[str] = set()
 
     def __enter__(self):
         # SIGTERM's handler first, then the run: a signal between the two would leave the run RUNNING
@@ -181,6 +182,36 @@ class FlowRun:
             self.client.log_artifact(cid, str(a))
         self.client.set_terminated(cid, "FINISHED")
         return cid
+
+    def log_datasets(self, names):
+        """The stimulus sets this run reads, as MLflow dataset inputs (the UI's 'Datasets used'; searchable
+        as `datasets.name`, `datasets.digest`): the digest is the set's recipe, shard layout and size
+        (dataset_fingerprint), the source its folder, the profile its size and stable share. MLflow's
+        own record of an input, rather than a child run per set beside the cells and trainings."""
+        import json
+
+        import pyarrow.parquet as pq
+
+        from tasks.stimuli import dataset_dir, dataset_files, dataset_fingerprint
+        inputs = []
+        for name in names:
+            if name in self._inputs:  # one flow may read a set in several stages (paper)
+                continue
+            files = dataset_files(self.cfg, name)
+            stable = [pq.read_table(f, columns=["stable"]).column("stable").to_pylist() for f in files]
+            n = sum(len(s) for s in stable)
+            profile = {"num_rows": n, "n_stable": sum(sum(s) for s in stable), "shards": len(files)}
+            inputs.append(DatasetInput(Dataset(name=name, digest=dataset_fingerprint(self.cfg, name),
+                                               source_type="local",
+                                               source=str(dataset_dir(self.cfg, name).resolve()),
+                                               schema=json.dumps({"mlflow_colspec": [
+                                                   {"name": f.name, "type": str(f.type)}
+                                                   for f in pq.read_schema(files[0])]}),
+                                               profile=json.dumps(profile)),
+                                       [InputTag("mlflow.data.context", "stimuli")]))
+            self._inputs.add(name)
+        if inputs:
+            self.client.log_inputs(self.run_id, datasets=inputs)
 
     def previous_run(self, same=("config_digest", "human_responses_digest")):
         """The latest finished parent run of this flow with the same values of the tags `same`: the same

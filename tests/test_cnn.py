@@ -290,6 +290,8 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     assert len(parent) == 1 and parent[0].info.status == "FINISHED"
     assert set(children) == {"lenet-n1000-s0", "alexnet_pretrained-not-run"}
     assert all(c.data.tags["mlflow.parentRunId"] == parent[0].info.run_id for c in children.values())
+    used = client.get_run(parent[0].info.run_id).inputs.dataset_inputs  # the sets it trained and evaluated on
+    assert sorted(d.dataset.name for d in used) == sorted(["train", *tcnn.EVAL_SETS])
     lenet = children["lenet-n1000-s0"]
     assert lenet.data.params["lr"] == "0.01" and lenet.data.params["network"] == "lenet"
     assert lenet.data.params["train_size"] == "1000" and lenet.data.params["image_size"] == "40"

@@ -1,5 +1,6 @@
 """grid_sweep end to end: real Ray, real MLflow on a temporary SQLite store, real Parquet; reruns,
 an added sigma, a killed run that resumes, and a Ray worker killed mid-task."""
+import json
 import os
 import signal
 import subprocess
@@ -77,6 +78,12 @@ def test_artifacts_and_child_runs(first_run):
     assert parent.data.tags["input.test.content"] == table_digest(read_dataset(cfg, "test"), ["scene_id"])
     assert parent.data.tags["published_results_digest"] == file_digest(published_path())
     assert parent.data.params["physics.n_runs"] == "3"
+    # the stimuli it read, as MLflow's own dataset inputs
+    (used,) = client.get_run(parent.info.run_id).inputs.dataset_inputs
+    assert (used.dataset.name, used.dataset.digest) == ("test", dataset_fingerprint(cfg, "test"))
+    assert json.loads(used.dataset.profile) == {"num_rows": 6, "n_stable": 3, "shards": 1}
+    assert used.dataset.source == str((Path(cfg.data_root) / "stimuli" / "test").resolve())
+    assert "image_png" in {c["name"] for c in json.loads(used.dataset.schema)["mlflow_colspec"]}
     children = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'",
                                   max_results=200)
     assert len(children) == 16

@@ -105,6 +105,9 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
     for exp3_or_4, table in (("boundary", "boundary.md"), ("transfer", "table3.md")):
         arts = {a.path for a in client.list_artifacts(parent.info.run_id, exp3_or_4)}
         assert {f"{exp3_or_4}/ipe_predictions.parquet", f"{exp3_or_4}/{table}"} <= arts, arts
+    used = [d.dataset.name for d in client.get_run(parent.info.run_id).inputs.dataset_inputs]
+    assert sorted(used) == sorted({"test", "train", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4",
+                                   "boundary_unstable", "transfer3", "transfer5"}), used  # each set once
     names = [r.data.tags["mlflow.runName"] for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert "boundary: IPE (0.1, 40, x n/4)" in names and "transfer: IPE (0.1, 40, x n/4)" in names, names
 
