@@ -10,6 +10,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from conf import config_from_argv
+from tasks import calibration
 from tasks.tables import published_results
 from tasks.tracking import tracking_uri
 
@@ -88,7 +89,7 @@ def test_the_full_ipe_can_be_fitted_on_its_posterior_samples(tmp_path, ray_sessi
 
 
 class Loss:
-    """A stand-in loss over the scale, remembering its evaluations as calibrate.Objective does."""
+    """A stand-in loss over the scale, remembering its evaluations as tasks.calibration.Objective does."""
 
     def __init__(self, f):
         self.f, self.seen = f, {}
@@ -101,15 +102,15 @@ class Loss:
 def test_the_fit_is_a_scale_of_the_search_range_and_an_end_of_it_is_flagged(capsys):
     flat = Loss(lambda s: 7.0)  # every scale ties (a few scenes: whole percentages)
     flat(1.0)  # the literal scale, evaluated first by main
-    assert calibrate.fit_scale(flat, 100.0, 1000.0, 3, 1) == pytest.approx(100.0)  # not the literal 1 outside
+    assert calibration.fit_scale(flat, 100.0, 1000.0, 3, 1) == pytest.approx(100.0)  # not the literal 1 outside
     capsys.readouterr()
     bowl = Loss(lambda s: (np.log(s) - np.log(400.0)) ** 2)
     bowl(1.0)
-    best = calibrate.fit_scale(bowl, 100.0, 1000.0, 5, 8)
+    best = calibration.fit_scale(bowl, 100.0, 1000.0, 5, 8)
     assert abs(np.log(best / 400.0)) < 0.05 and "warning" not in capsys.readouterr().out
     falling = Loss(lambda s: -s)  # the loss still falls at hi: the range is too narrow
     falling(1.0)
-    assert calibrate.fit_scale(falling, 100.0, 1000.0, 3, 2) == pytest.approx(1000.0)
+    assert calibration.fit_scale(falling, 100.0, 1000.0, 3, 2) == pytest.approx(1000.0)
     assert "is an end of the search range [100, 1000]" in capsys.readouterr().out
 
 
