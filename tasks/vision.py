@@ -2,7 +2,7 @@
 
 The vision runs once per scene and every (sigma, phi) cell of the physics sweep reuses it:
 `run_vision` writes (or finds) data_root/vision/<dataset>/<digest>/chunk-<a>-<b>.{samples,scenes}.parquet, and
-`physics_scenes` turns the samples into the sweep's input (20 candidate towers per scene).
+`physics_scenes` turns the samples into the sweep's input (physics.n_runs candidate towers per scene).
 
 samples.parquet: scene_id, sample_index, n_blocks, block_x, block_y, log_likelihood (kept samples,
 after burn-in, thinned). scenes.parquet: one row per scene: status ("ok" or "error"), error (the
