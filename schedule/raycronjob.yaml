@@ -6,16 +6,18 @@
 # volume every pod mounts (data root, reused across runs: finished stages are not recomputed). Images
 # rarely hold .git: set PHYSCENE_GIT_COMMIT (and PHYSCENE_GIT_DIRTY) in the image, e.g. from a build
 # argument, so that each run's MLflow tags name the code that ran. The claim physcene-shared must be
-# ReadWriteMany (head and workers mount it at once). The schedule is in the operator's time zone
-# (usually UTC), not the nodes'. authOptions (KubeRay >= 1.5.1, Ray >= 2.52) has the operator make a
+# ReadWriteMany (head and workers mount it at once). The schedule is in timeZone (UTC here; left out,
+# it would be the operator's local time zone). authOptions (KubeRay >= 1.5.1, Ray >= 2.52) has the operator make a
 # token and give it to every Ray container, for heads that ask for one.
-# Not run against a real KubeRay here: check it with kubectl apply --dry-run=server -f first.
+# Its shape follows KubeRay's RayCronJob documentation (jobTemplate.spec, which 1.8 requires; timeZone),
+# read on 2026-12-19; not run against a real KubeRay here: check it with kubectl apply --dry-run=server -f.
 apiVersion: ray.io/v1
 kind: RayCronJob
 metadata:
   name: physcene-grid-sweep
 spec:
   schedule: "0 3 * * 1"
+  timeZone: "UTC"
   jobTemplate:
     spec:
       entrypoint: >-

@@ -32,7 +32,7 @@ def test_schedule_pieces_run_the_grid_sweep_tagged_as_scheduled():
     assert "tracking.scheduled=true" in (sched / "ray_job_submit.sh").read_text()
     job = yaml.safe_load((sched / "raycronjob.yaml").read_text())
     assert job["apiVersion"] == "ray.io/v1" and job["kind"] == "RayCronJob"
-    assert len(job["spec"]["schedule"].split()) == 5
+    assert len(job["spec"]["schedule"].split()) == 5 and job["spec"]["timeZone"] == "UTC"
     spec = job["spec"]["jobTemplate"]["spec"]  # KubeRay >= 1.8: the RayJob spec one level down
     assert {"entrypoint", "rayClusterSpec"} <= set(spec) and set(job["spec"]["jobTemplate"]) <= {"metadata", "spec"}
     entry = spec["entrypoint"]
