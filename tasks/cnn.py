@@ -182,6 +182,15 @@ def cnn_dir(cfg: Config) -> Path:
 
 # ------------------------------------------------------------------ the Ray Train worker
 
+def kernels(device) -> str:
+    """Which kernels computed an epoch (rank 0's): torch's CPU instruction set (e.g. AVX2), or the GPU's
+    name. Another kind gives other weights from the same seeds (README, determinism), so each epoch
+    records it, and a training resumed on another kind of node says so in its child run."""
+    if device.type == "cuda":
+        return f"cuda:{torch.cuda.get_device_name(device)}"
+    return f"cpu:{torch.backends.cpu.get_cpu_capability()}"
+
+
 def train_loop(config: dict):
     """One training on one Ray Train worker: resume from the latest checkpoint if any, report metrics each
     epoch and a checkpoint as the module docstring says, and after the last epoch (rank 0) predict on
@@ -216,7 +225,7 @@ def train_loop(config: dict):
         if epoch >= first:  # (an already finished run only re-reports its last epoch)
             stream.set_epoch(epoch)
             metrics, step = train_epoch(spec, model, opt, stream, epoch, step, device, rank, world)
-            history.append({"epoch": epoch, **metrics})
+            history.append({"epoch": epoch, **metrics, "kernels": kernels(device)})
         # Checkpoints every `checkpoint_steps` (at an epoch's end) and at the end: a 100-image set has
         # hundreds of tiny epochs, and an AlexNet checkpoint (weights + momentum) is ~460 MB.
         if step - last_saved < config["checkpoint_steps"] and epoch not in (last, spec.epochs - 1):
@@ -429,7 +438,9 @@ def _log_child(cfg, run, meta: dict, settings: dict, reused: bool):
     if run is None:
         return
     hist = meta["history"]
+    ran_on = sorted({h.get("kernels", "unknown") for h in hist})  # "unknown": a record of before it was kept
     params = {"network": meta["network"], "train_size": meta["train_size"], "subset": meta["subset"],
+              "kernels": ",".join(ran_on),
               "digest": meta["digest"], "pool_size": cfg.stimuli.n_train, **meta["spec"],
               "num_workers": cfg.cnn.num_workers, "cpus_per_worker": cfg.cnn.cpus_per_worker,
               "cache_mb": cfg.cnn.cache_mb, "optimizer": "SGD", **settings}

@@ -295,6 +295,7 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     lenet = children["lenet-n1000-s0"]
     assert lenet.data.params["lr"] == "0.01" and lenet.data.params["network"] == "lenet"
     assert lenet.data.params["train_size"] == "1000" and lenet.data.params["image_size"] == "40"
+    assert lenet.data.params["kernels"] == f"cpu:{torch.backends.cpu.get_cpu_capability()}"  # what computed it
     history = client.get_metric_history(lenet.info.run_id, "train_loss")
     assert [m.step for m in history] == list(range(10)) and history[-1].value < history[0].value
     # beats chance on 200 held-out, balanced test images (chance reaches 60% with p < 0.003)
