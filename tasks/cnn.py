@@ -182,13 +182,23 @@ def cnn_dir(cfg: Config) -> Path:
 
 # ------------------------------------------------------------------ the Ray Train worker
 
+KERNEL_SETTINGS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")  # environment overrides of torch's kernels
+
+
 def kernels(device) -> str:
-    """Which kernels computed an epoch (rank 0's): torch's CPU instruction set (e.g. AVX2), or the GPU's
-    name. Another kind gives other weights from the same seeds (README, determinism), so each epoch
-    records it, and a training resumed on another kind of node says so in its child run."""
+    """What computed an epoch on rank 0: the GPU's name, or torch's CPU instruction set, the CPU model
+    (oneDNN picks its kernels by it, apart from torch's) and any override of either. Another kind gives
+    other weights from the same seeds (README, determinism), so each epoch records it."""
     if device.type == "cuda":
         return f"cuda:{torch.cuda.get_device_name(device)}"
-    return f"cpu:{torch.backends.cpu.get_cpu_capability()}"
+    model = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    overrides = "".join(f" {k}={os.environ[k]}" for k in KERNEL_SETTINGS if k in os.environ)
+    return f"cpu:{torch.backends.cpu.get_cpu_capability()} {model}{overrides}"
 
 
 def train_loop(config: dict):
@@ -260,19 +270,17 @@ SNAPSHOT = "checkpoint_manager_snapshot.json"  # Ray Train's list of a run's che
 def resume_problem(folder: Path) -> str | None:
     """Why Ray Train cannot resume the run stored in `folder`; None when it can or there is nothing to
     resume. Ray rewrites its snapshot in place (no rename), so a kill can leave it cut short, and a
-    cleanup stopped half way can leave it naming a deleted checkpoint; Ray refuses a snapshot of another
-    Ray version too. Each would fail every later fit under the run's name, so every later sweep."""
+    cleanup stopped half way can leave it naming a deleted checkpoint. Ray refuses either, on every later
+    fit under the run's name, so every later sweep. (A snapshot of another Ray version that parses, Ray
+    2.61 resumes: not a problem here.)"""
     snap = folder / SNAPSHOT
     if not snap.exists():
         return None
     try:
         state = json.loads(snap.read_text())
         names = [r["checkpoint_dir_name"] for r in state["checkpoint_results"]]
-        version = state.get("ray_version")
     except (OSError, ValueError, KeyError, TypeError) as e:
         return f"its {SNAPSHOT} is unreadable ({type(e).__name__}: {e})"
-    if version != ray.__version__:
-        return f"it was saved by Ray {version}, and this is Ray {ray.__version__}"
     gone = [n for n in names if not (folder / n / "state.pt").is_file()]
     return f"its checkpoint {gone[0]} is gone" if gone else None
 
@@ -345,6 +353,7 @@ def record_trial(cfg: Config, rec: dict) -> dict:
     if not cfg.cnn.keep_checkpoints:  # the snapshot first: a removal stopped half way leaves none to trust
         (rec["storage"] / SNAPSHOT).unlink(missing_ok=True)
         shutil.rmtree(rec["storage"], ignore_errors=True)
+        shutil.rmtree(rec["storage"].with_name(rec["storage"].name + ".unusable"), ignore_errors=True)
     return meta
 
 

@@ -4,9 +4,9 @@ The file is a CSV with the header `scene_id,n_responses,n_fall`: one row per ima
 datasets, in dataset and scene order, counting only participants who finished their group and
 answered every catch trial correctly (n_responses may be 0 for a group nobody has done yet). Catch
 trials are not in it. Beside it, `<name>.summary.json` says who was excluded and why (by session
-number, not by platform id), and each group's progress. Both are written atomically, the CSV first;
-the summary names the CSV's sha256, so an export killed between the two leaves a summary that the
-analyses see does not describe the file (tasks.responses).
+number, not by platform id), and each group's progress. Both are written atomically, the summary
+first; it names the CSV's sha256, so an export killed between the two leaves no CSV (a first export)
+or a summary that the analyses see does not describe the file (tasks.responses).
 """
 from __future__ import annotations
 

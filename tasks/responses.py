@@ -119,4 +119,4 @@ def _check_same_towers(cfg: Config, path: Path) -> None:
             raise ConfigError(f"human.responses: {path} holds judgments of other towers of {name!r}: its "
                               f"summary names towers {digest}, this config makes {ours[name]} (the seed, the "
                               f"world settings or the set's recipe differ from the experiment's; the boundary sets' "
-                              f"recipe changed on 2026-12-15)")
+                              f"recipe changed on 2026-12-15 and 2026-12-19)")

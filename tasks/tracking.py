@@ -186,8 +186,10 @@ class FlowRun:
     def log_datasets(self, names):
         """The stimulus sets this run reads, as MLflow dataset inputs (the UI's 'Datasets used'; searchable
         as `datasets.name`, `datasets.digest`): the digest is the set's recipe, shard layout and size
-        (dataset_fingerprint), the source its folder, the profile its size and stable share. MLflow's
-        own record of an input, rather than a child run per set beside the cells and trainings."""
+        (dataset_fingerprint), the profile its size and stable share. MLflow's own record of an input,
+        rather than a child run per set beside the cells and trainings. MLflow keeps one dataset per
+        (experiment, name, digest), whose source is the folder of the first run that logged it; this
+        run's own folder is the input's tag physcene.folder (a laptop and a cluster share one store)."""
         import json
 
         import pyarrow.parquet as pq
@@ -201,14 +203,15 @@ class FlowRun:
             stable = [pq.read_table(f, columns=["stable"]).column("stable").to_pylist() for f in files]
             n = sum(len(s) for s in stable)
             profile = {"num_rows": n, "n_stable": sum(sum(s) for s in stable), "shards": len(files)}
+            folder = str(dataset_dir(self.cfg, name).resolve())
             inputs.append(DatasetInput(Dataset(name=name, digest=dataset_fingerprint(self.cfg, name),
-                                               source_type="local",
-                                               source=str(dataset_dir(self.cfg, name).resolve()),
+                                               source_type="local", source=folder,
                                                schema=json.dumps({"mlflow_colspec": [
                                                    {"name": f.name, "type": str(f.type)}
                                                    for f in pq.read_schema(files[0])]}),
                                                profile=json.dumps(profile)),
-                                       [InputTag("mlflow.data.context", "stimuli")]))
+                                       [InputTag("mlflow.data.context", "stimuli"),
+                                        InputTag("physcene.folder", folder)]))
             self._inputs.add(name)
         if inputs:
             self.client.log_inputs(self.run_id, datasets=inputs)

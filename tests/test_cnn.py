@@ -245,7 +245,7 @@ def test_a_damaged_ray_train_run_is_trained_again_not_resumed(data_root):
     snapshot.write_text(good[:len(good) // 2])
     assert "unreadable" in tcnn.resume_problem(folder)
     snapshot.write_text(json.dumps({**json.loads(good), "ray_version": "2.0.0"}))
-    assert "Ray 2.0.0" in tcnn.resume_problem(folder)
+    assert tcnn.resume_problem(folder) is None  # another Ray's snapshot that reads: Ray resumes it
     snapshot.write_text(good)
     shutil.rmtree(folder / checkpoint)
     assert f"checkpoint {checkpoint} is gone" in tcnn.resume_problem(folder)
@@ -295,7 +295,7 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     lenet = children["lenet-n1000-s0"]
     assert lenet.data.params["lr"] == "0.01" and lenet.data.params["network"] == "lenet"
     assert lenet.data.params["train_size"] == "1000" and lenet.data.params["image_size"] == "40"
-    assert lenet.data.params["kernels"] == f"cpu:{torch.backends.cpu.get_cpu_capability()}"  # what computed it
+    assert lenet.data.params["kernels"].startswith(f"cpu:{torch.backends.cpu.get_cpu_capability()} ")  # what ran it
     history = client.get_metric_history(lenet.info.run_id, "train_loss")
     assert [m.step for m in history] == list(range(10)) and history[-1].value < history[0].value
     # beats chance on 200 held-out, balanced test images (chance reaches 60% with p < 0.003)

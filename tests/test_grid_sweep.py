@@ -83,6 +83,7 @@ def test_artifacts_and_child_runs(first_run):
     assert (used.dataset.name, used.dataset.digest) == ("test", dataset_fingerprint(cfg, "test"))
     assert json.loads(used.dataset.profile) == {"num_rows": 6, "n_stable": 3, "shards": 1}
     assert used.dataset.source == str((Path(cfg.data_root) / "stimuli" / "test").resolve())
+    assert {t.key: t.value for t in used.tags}["physcene.folder"] == used.dataset.source
     assert "image_png" in {c["name"] for c in json.loads(used.dataset.schema)["mlflow_colspec"]}
     children = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'",
                                   max_results=200)
