@@ -365,8 +365,8 @@ def pool_labels(cfg: Config) -> np.ndarray:
 
 def train_stable_pct(cfg: Config, labels: np.ndarray, network: str, size: int, subset: int) -> float:
     """The share (%) of stable towers in a training subset. The subsets are drawn without regard to the
-    label, so a small one is not half and half (from a half-stable pool, 50 +- 5% at 100 images), which shifts a network's
-    bias between the stable and the unstable half of Table 2."""
+    label, so a small one is not half and half (from a half-stable pool, 50 +- 5% at 100 images), which
+    shifts a network's bias between the stable and the unstable half of Table 2."""
     return 100.0 * float(labels[subset_indices(len(labels), size, cfg.seed, subset)].mean())
 
 
