@@ -39,7 +39,8 @@ def _rows(summary, networks, not_run, published_rows, cols, ours):
             key = paper_key(net, n)
             paper = published_rows.get(key) if key else None
             rows.append({"network": net, "train_size": n, "n_models": s["n_models"],
-                         "train_stable_pct": _pct_range(s), **{c: round(ours(s, c), 1) for c in cols}, "paper_row": key if paper else "",
+                         "train_stable_pct": _pct_range(s), **{c: round(ours(s, c), 1) for c in cols},
+                         "paper_row": key if paper else "",
                          **{f"paper_{c}": (v if paper else "") for c, v in zip(cols, paper or [None] * len(cols))},
                          "status": status(s)})
     return rows

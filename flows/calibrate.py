@@ -78,9 +78,9 @@ def main(argv: list[str]) -> int:
     preflight(cfg, ["test"])
     if opts["model"] == "ipe":
         check_vision(cfg, ["test"], True)
-    table1(cfg)  # the grid must be Table 1's: before Ray starts
+    target = table1(cfg)  # the grid must be Table 1's: before Ray starts
     init_ray(cfg.ray)  # before the stimuli may be made: ray.address is honoured, and an unreachable one named
-    result, js, md, run_id = calibrate(cfg, opts)
+    result, js, md, run_id = calibrate(cfg, opts, target)
     print(markdown(cfg, result))
     print(f"wrote {js} and {md}; MLflow run {run_id} (experiment 'calibrate')")
     print(f"to use it: physics.force_scale={result['force_scale']:.1f} on the command line, or in conf/<profile>.yaml")

@@ -121,11 +121,11 @@ def markdown(cfg, result) -> str:
         result["note"], ""])
 
 
-def calibrate(cfg: Config, opts: dict) -> tuple[dict, Path, Path, str]:
-    """Fit the force scale with the search settings `opts` (lo, hi, coarse, refine, model); returns the
-    result (as written to force_scale.json), the JSON and Markdown paths, and the MLflow run id."""
+def calibrate(cfg: Config, opts: dict, target: np.ndarray) -> tuple[dict, Path, Path, str]:
+    """Fit the force scale to `target` (table1(cfg)) with the search settings `opts` (lo, hi, coarse,
+    refine, model); returns the result (as written to force_scale.json), the JSON and Markdown paths, and
+    the MLflow run id."""
     model = opts["model"]
-    target = table1(cfg)
     geometry = test_geometry(cfg, "test")
     stable = dict(zip(geometry.column("scene_id").to_pylist(), geometry.column("stable").to_pylist()))
     if model == "ipe":  # the posterior samples, as Experiment 1's full IPE reads them (the vision once)

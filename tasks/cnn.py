@@ -36,7 +36,7 @@ from cnn.report import one_answer
 from cnn.train import TrainSpec, epochs_for, new_model, new_optimizer, restore, state, train_epoch, unwrap
 from conf import Config, ConfigError
 from tasks import store
-from tasks.stimuli import dataset_files, pixels_fingerprint
+from tasks.stimuli import dataset_files, pixels_fingerprint, read_dataset
 
 # Bumped whenever a change can alter trained weights or predictions, so stored trainings are not reused
 # across it (1: world size, threads, device and the weights file's content joined the training's digest;
@@ -188,7 +188,8 @@ KERNEL_SETTINGS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")  # environment o
 def kernels(device) -> str:
     """What computed an epoch on rank 0: the GPU's name, or torch's CPU instruction set, the CPU model
     (oneDNN picks its kernels by it, apart from torch's) and any override of either. Another kind gives
-    other weights from the same seeds (README, determinism), so each epoch records it."""
+    other weights from the same seeds (README, determinism), so each epoch records it (read once per
+    worker process, which stays on one machine)."""
     if device.type == "cuda":
         return f"cuda:{torch.cuda.get_device_name(device)}"
     model = "unknown CPU"
@@ -231,11 +232,12 @@ def train_loop(config: dict):
     last = spec.epochs - 1 if config.get("stop_after") is None else min(spec.epochs - 1, config["stop_after"])
     epochs = list(range(first, last + 1)) or ([spec.epochs - 1] if first >= spec.epochs else [])
     last_saved = step
+    ran_on = kernels(device)
     for epoch in epochs:
         if epoch >= first:  # (an already finished run only re-reports its last epoch)
             stream.set_epoch(epoch)
             metrics, step = train_epoch(spec, model, opt, stream, epoch, step, device, rank, world)
-            history.append({"epoch": epoch, **metrics, "kernels": kernels(device)})
+            history.append({"epoch": epoch, **metrics, "kernels": ran_on})
         # Checkpoints every `checkpoint_steps` (at an epoch's end) and at the end: a 100-image set has
         # hundreds of tiny epochs, and an AlexNet checkpoint (weights + momentum) is ~460 MB.
         if step - last_saved < config["checkpoint_steps"] and epoch not in (last, spec.epochs - 1):
@@ -359,8 +361,7 @@ def record_trial(cfg: Config, rec: dict) -> dict:
 
 def pool_labels(cfg: Config) -> np.ndarray:
     """The training pool's `stable` labels in scene order (the one column read, not the images)."""
-    return np.concatenate([pq.read_table(f, columns=["stable"]).column("stable").to_numpy(zero_copy_only=False)
-                           for f in dataset_files(cfg, "train")]).astype(bool)
+    return read_dataset(cfg, "train", ["stable"]).column("stable").to_numpy().astype(bool)
 
 
 def train_stable_pct(cfg: Config, labels: np.ndarray, network: str, size: int, subset: int) -> float:

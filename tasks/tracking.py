@@ -194,15 +194,14 @@ class FlowRun:
 
         import pyarrow.parquet as pq
 
-        from tasks.stimuli import dataset_dir, dataset_files, dataset_fingerprint
+        from tasks.stimuli import dataset_dir, dataset_files, dataset_fingerprint, read_dataset
         inputs = []
         for name in names:
             if name in self._inputs:  # one flow may read a set in several stages (paper)
                 continue
             files = dataset_files(self.cfg, name)
-            stable = [pq.read_table(f, columns=["stable"]).column("stable").to_pylist() for f in files]
-            n = sum(len(s) for s in stable)
-            profile = {"num_rows": n, "n_stable": sum(sum(s) for s in stable), "shards": len(files)}
+            stable = read_dataset(self.cfg, name, ["stable"]).column("stable").to_pylist()
+            profile = {"num_rows": len(stable), "n_stable": sum(stable), "shards": len(files)}
             folder = str(dataset_dir(self.cfg, name).resolve())
             inputs.append(DatasetInput(Dataset(name=name, digest=dataset_fingerprint(self.cfg, name),
                                                source_type="local", source=folder,
