@@ -36,8 +36,10 @@ def main(argv=None):
         # a previous run whose digest covers other things (before predictions were in it) is not compared
         comparable = previous is not None and previous.data.tags.get("results_digest_kind") == RESULTS_DIGEST_KIND
         changed = comparable and previous.data.tags.get("results_digest") != out["results_digest"]
+        # none: a first run has nothing to compare with; unknown: the previous one cannot be compared
+        verdict = "none" if previous is None else str(changed).lower() if comparable else "unknown"
         run.set_tags({"results_digest": out["results_digest"], "results_digest_kind": RESULTS_DIGEST_KIND,
-                      "results_changed": str(changed).lower() if comparable or previous is None else "unknown",
+                      "results_changed": verdict,
                       "previous_run": previous.info.run_id if previous is not None else "none"})
         run.log_metrics({k: v for k, v in out["timings"].items()} | {"wall_s": time.perf_counter() - t0})
     print(out["files"]["table1_md"].read_text())

@@ -78,6 +78,8 @@ def test_artifacts_and_child_runs(first_run):
     assert parent.data.tags["input.test.content"] == table_digest(read_dataset(cfg, "test"), ["scene_id"])
     assert parent.data.tags["published_results_digest"] == file_digest(published_path())
     assert parent.data.params["physics.n_runs"] == "3"
+    # the first run of its config: nothing to compare with, so neither changed nor unchanged
+    assert (parent.data.tags["previous_run"], parent.data.tags["results_changed"]) == ("none", "none")
     # the stimuli it read, as MLflow's own dataset inputs
     (used,) = client.get_run(parent.info.run_id).inputs.dataset_inputs
     assert (used.dataset.name, used.dataset.digest) == ("test", dataset_fingerprint(cfg, "test"))
