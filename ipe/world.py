@@ -14,6 +14,10 @@ PAPER_OFFSET_SD4 = 0.29  # the paper's sd for four blocks
 # (2: the critical offset points at a face of the block below; before, at a direction of the stimuli's
 # camera range, most of them diagonal, where a visual instability of 4 is 0.28 m from each face, not 0.1)
 BOUNDARY_RULE = 2
+# Bumped when sample_barely_unstable_tower's rule changes (2: the stack above the critical level leans in
+# steps of at most 0.4 m, so no block's centre overhangs the block below; before, one offset carried it
+# all, and in most towers a block's own centre lay past the edge below: a pile that looks unstable)
+BARELY_UNSTABLE_RULE = 2
 
 
 def sample_tower(rng: np.random.Generator, n_blocks: int, offset_sd: float) -> tuple[np.ndarray, np.ndarray]:
@@ -124,18 +128,39 @@ def sample_boundary_tower(rng, n_blocks: int, instability: float, size: float = 
     return bx, by, float(angle)
 
 
-def sample_barely_unstable_tower(rng, n_blocks: int, max_excess: float = 0.1, size: float = 1.0):
-    """An unstable tower that looks nearly stable (Experiment 3's test of the CNNs): one level's centre
-    of mass lies just past an edge of the block below (by 1 cm to max_excess), the other offsets are
-    small. Returns (block_x, block_y, critical_direction_radians)."""
-    k = rng.integers(n_blocks - 1)
-    axis = rng.integers(4) * np.pi / 2  # past one of the four edges
-    along = size / 2 + rng.uniform(0.01, max_excess)
-    across = rng.uniform(-0.2, 0.2) * size
-    lengths = 0.25 * size * np.sqrt(rng.uniform(0.0, 1.0, size=n_blocks - 1))
-    angles = rng.uniform(0.0, 2 * np.pi, size=n_blocks - 1)
-    v = np.stack([lengths * np.cos(angles), lengths * np.sin(angles)], axis=1)
-    c, s_ = np.cos(axis), np.sin(axis)
-    v[k] = [along * c - across * s_, along * s_ + across * c]
-    bx, by = tower_from_support_offsets(v)
-    return bx, by, float(axis)
+def sample_barely_unstable_tower(rng, n_blocks: int, max_excess: float = 0.1, size: float = 1.0,
+                                 max_tries: int = 10_000):
+    """An unstable tower that looks stable (Experiment 3's test of the CNNs, "unstable but visually
+    stable"): no block's centre is more than LOOKS_STABLE (0.4 m) from the centre of the block below, so
+    none overhangs as a visual-instability-4 pile does, yet the blocks above one level, together, have
+    their centre of mass 1 cm to max_excess past an edge of that level's block, and at that level only.
+    So the critical level has at least two blocks above it (a lone block past an edge overhangs by its
+    own centre): they lean one way in small steps whose sum tips the stack. Returns (block_x, block_y,
+    critical_direction_radians), the direction being the face the stack leans past."""
+    if n_blocks < 3:
+        raise ValueError(f"n_blocks: a stack of two blocks over an edge needs at least 3 blocks, got {n_blocks}")
+    for _ in range(max_tries):
+        k = rng.integers(n_blocks - 2)  # the critical level: one with two or more blocks above
+        m = n_blocks - 1 - k
+        axis = rng.integers(4) * np.pi / 2
+        target = size / 2 + rng.uniform(0.01, max_excess)
+        steps = np.zeros((n_blocks - 1, 2))  # block j + 1's centre minus block j's, in the lean's frame
+        lengths, angles = 0.15 * size * np.sqrt(rng.uniform(0.0, 1.0, k)), rng.uniform(0.0, 2 * np.pi, k)
+        steps[:k] = np.stack([lengths * np.cos(angles), lengths * np.sin(angles)], axis=1)
+        along = rng.uniform(0.2, 1.0, m)
+        # block i above the critical one sits at the sum of the first i steps: the stack's centre of mass
+        # is sum_j (m - j) along_j / m, scaled to the target
+        steps[k:, 0] = along * target * m / (np.arange(m, 0, -1) @ along)
+        steps[k:, 1] = rng.uniform(-0.1, 0.1, m) * size
+        c, s_ = np.cos(axis), np.sin(axis)
+        steps = steps @ np.array([[c, s_], [-s_, c]])
+        if np.linalg.norm(steps, axis=1).max() > LOOKS_STABLE * size:
+            continue
+        xy = np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
+        past = (np.abs(support_offsets(xy[:, 0], xy[:, 1])) > size / 2).any(axis=1)
+        if past.sum() == 1 and past[k]:
+            return xy[:, 0].copy(), xy[:, 1].copy(), float(axis)
+    raise RuntimeError(f"no barely unstable {n_blocks}-block tower in {max_tries} tries")
+
+
+LOOKS_STABLE = 0.4  # m: the most a block's centre lies from the centre of the block below, in a barely unstable tower

@@ -21,7 +21,7 @@ from conf.config import RenderConf
 from ipe.camera import RESTRICTED_RULE, CameraDistribution, fixed_views
 from ipe.render import RENDERER_VERSION, TowerRenderer, encode_png
 from ipe.scenes import DatasetSpec, experiment_specs, make_scene
-from ipe.world import BOUNDARY_RULE
+from ipe.world import BARELY_UNSTABLE_RULE, BOUNDARY_RULE
 from tasks import store
 
 SCHEMA_VERSION = 1
@@ -61,6 +61,8 @@ def towers_recipe(cfg: Config, spec: DatasetSpec) -> dict:
               "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
     if spec.kind == "boundary":  # how its critical offsets are drawn
         recipe["boundary_rule"] = BOUNDARY_RULE
+    if spec.kind == "barely_unstable":
+        recipe["barely_unstable_rule"] = BARELY_UNSTABLE_RULE
     return recipe
 
 

@@ -112,16 +112,28 @@ def test_seed_value_is_fixed_across_machines():
     np.testing.assert_array_equal(a, b)
 
 
-def test_barely_unstable_towers_fall_by_a_hair():
+def test_barely_unstable_towers_fall_by_a_hair_and_look_stable():
     rng = rng_for("test", "barely")
-    for _ in range(200):
-        bx, by, _ = sample_barely_unstable_tower(rng, 4)
-        assert not is_stable(bx, by)
-        v = support_offsets(bx, by)
-        worst = np.abs(v).max()
-        assert 0.5 < worst <= 0.6  # just past an edge
-        assert (np.abs(v) > 0.5).any(axis=1).sum() == 1  # at one level only
-        assert 5.0 < visual_instability(bx, by) < 6.4
+    levels = set()
+    for n in (3, 4, 5):
+        for _ in range(200):
+            bx, by, axis = sample_barely_unstable_tower(rng, n)
+            assert not is_stable(bx, by)
+            v = support_offsets(bx, by)
+            past = (np.abs(v) > 0.5).any(axis=1)
+            assert past.sum() == 1  # at one level only
+            (k,) = np.flatnonzero(past)
+            assert 0.51 <= np.abs(v[k]).max() <= 0.6  # 1 to 10 cm past an edge
+            # past the face the camera is told about: the lean's direction
+            assert np.isclose(v[k] @ [np.cos(axis), np.sin(axis)], np.abs(v[k]).max())
+            assert k <= n - 3  # two or more blocks above it
+            steps = np.hypot(np.diff(bx), np.diff(by))
+            assert steps.max() <= 0.4 + 1e-12  # no block's centre over the edge of the block below
+            assert 5.0 < visual_instability(bx, by) < 6.4
+            levels.add((n, int(k)))
+    assert levels == {(3, 0), (4, 0), (4, 1), (5, 0), (5, 1), (5, 2)}  # every level that can carry it
+    with pytest.raises(ValueError, match="n_blocks"):
+        sample_barely_unstable_tower(rng, 2)
 
 
 def test_the_restricted_camera_is_a_training_camera_that_sees_the_deviation_side_on():
