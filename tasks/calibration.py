@@ -21,7 +21,7 @@ from tasks.physics import perfect_scenes, test_geometry
 from tasks.stimuli import geometry_fingerprint
 from tasks.tables import published_results
 from tasks.tracking import flow_run
-from tasks.vision import inferred_scenes
+from tasks.vision import inferred_scenes, kernels_tags
 
 GOLDEN = (math.sqrt(5) - 1) / 2
 
@@ -30,6 +30,8 @@ def log_to_mlflow(cfg, result: dict, artifacts: list[Path]) -> str:
     """One MLflow run (experiment 'calibrate', from this driver only): the fit, per-cell residuals, files."""
     with flow_run(cfg, "calibrate") as run:
         run.log_datasets(["test"])
+        if result.get("model") == "ipe":  # the fit read the vision's posterior
+            run.set_tags(kernels_tags(cfg, ["test"]))
         metrics = {"force_scale": result["force_scale"], "loss": result["loss"], "rmse": result["rmse"],
                    "loss_literal": result["loss_literal"]}
         for cell in result["cells"]:

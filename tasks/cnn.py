@@ -36,6 +36,7 @@ from cnn.report import one_answer
 from cnn.train import TrainSpec, epochs_for, new_model, new_optimizer, restore, state, train_epoch, unwrap
 from conf import Config, ConfigError
 from tasks import store
+from tasks.runtime import cpu_model
 from tasks.stimuli import dataset_files, pixels_fingerprint, read_dataset
 
 # Bumped whenever a change can alter trained weights or predictions, so stored trainings are not reused
@@ -192,14 +193,8 @@ def kernels(device) -> str:
     worker process, which stays on one machine)."""
     if device.type == "cuda":
         return f"cuda:{torch.cuda.get_device_name(device)}"
-    model = "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
-    except OSError:
-        pass
     overrides = "".join(f" {k}={os.environ[k]}" for k in KERNEL_SETTINGS if k in os.environ)
-    return f"cpu:{torch.backends.cpu.get_cpu_capability()} {model}{overrides}"
+    return f"cpu:{torch.backends.cpu.get_cpu_capability()} {cpu_model()}{overrides}"
 
 
 def train_loop(config: dict):

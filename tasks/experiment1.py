@@ -71,6 +71,8 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     timings["vision_s"] = time.perf_counter() - t
     if vision:
         run.log_metrics({f"vision_{k}": v for k, v in vision.items()})
+        from tasks.vision import kernels_tags
+        run.set_tags(kernels_tags(cfg, [DATASET]))
     published, published_corr = published_table1(), published_table1_corr()
 
     grids, preds = {}, []

@@ -172,6 +172,8 @@ def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     counts: list[str] = []
     rows, ipe_table = _ipe_and_human_rows(cfg, BOUNDARY_SETS, progress, counts)
     run.log_datasets(BOUNDARY_SETS)
+    from tasks.vision import kernels_tags
+    run.set_tags(kernels_tags(cfg, BOUNDARY_SETS))  # the full IPE's vision ran on every set
     cnn, missing = cnn_predictions(cfg)
     unstable_rows = []
     if cnn is not None:
@@ -206,6 +208,8 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     counts: list[str] = []
     rows, ipe_table = _ipe_and_human_rows(cfg, TRANSFER_SETS, progress, counts)
     run.log_datasets(TRANSFER_SETS)
+    from tasks.vision import kernels_tags
+    run.set_tags(kernels_tags(cfg, TRANSFER_SETS))
     cnn, missing = cnn_predictions(cfg)
     if cnn is not None:
         rows += _cnn_rows(cnn, TRANSFER_SETS, _sizes_shown)

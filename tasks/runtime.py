@@ -1,6 +1,8 @@
 """Starting or joining Ray, the same way in every flow."""
 from __future__ import annotations
 
+import functools
+import importlib
 import os
 
 import ray
@@ -41,3 +43,31 @@ def _unreachable(address: str) -> str | None:
     if not sep or not host or not port.isdigit():
         return None
     return refused(host.removeprefix("[").removesuffix("]"), int(port))  # [::1]:6379
+
+
+@functools.cache
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), 'unknown CPU' elsewhere: numeric libraries pick their
+    kernels by it, and another kind of kernel rounds sums differently (README, determinism)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "unknown CPU")
+    except OSError:
+        return "unknown CPU"
+
+
+@functools.cache
+def blas_kernels() -> str:
+    """What computes numpy's products in this process: its BLAS and the kernel family it picked for this CPU
+    (OpenBLAS's `architecture`, e.g. 'openblas:Haswell'), the CPU model, and an OPENBLAS_CORETYPE override.
+    The vision records it with each chunk: chunks from two families can differ in the last bits."""
+    from threadpoolctl import threadpool_info
+
+    importlib.import_module("numpy")  # loads its BLAS, which threadpoolctl finds among the loaded libraries
+
+    libs = [i for i in threadpool_info() if i.get("user_api") == "blas"]
+    # numpy's wheel bundles its own OpenBLAS (numpy.libs/); torch, if loaded, brings another
+    own = [i for i in libs if "numpy" in i.get("filepath", "")] or libs
+    blas = ",".join(sorted({f"{i.get('internal_api')}:{i.get('architecture') or 'unknown'}" for i in own})) or "unknown"
+    override = f" OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']}" if "OPENBLAS_CORETYPE" in os.environ else ""
+    return f"{blas} {cpu_model()}{override}"

@@ -35,7 +35,7 @@ from ipe.seeding import rng_for
 from ipe.vision import REVISION as VISION_REVISION
 from ipe.vision import ObservationError, VisionParams, infer_towers, observation_from_rgb
 from tasks import store
-from tasks.runtime import init_ray
+from tasks.runtime import blas_kernels, init_ray
 from tasks import stimuli
 from tasks.stimuli import VIEW_COLUMNS, camera_distribution
 
@@ -155,8 +155,13 @@ def infer_chunk(scenes: list[dict], params: VisionParams, cams, seed: int, block
                 row[f"accept_{name}"] = None if np.isnan(rates[c, m]) else float(rates[c, m])
         for name in SCENES_SCHEMA.names:
             rows[name].append(row[name])
-    return pa.table(samples, schema=SAMPLES_SCHEMA), pa.table(rows, schema=SCENES_SCHEMA)
+    # which kernels computed the chunk, in its scenes file's footer (kernels_tags): not a column, so chunks
+    # stored before it was recorded still read, as 'unknown'
+    per_scene = pa.table(rows, schema=SCENES_SCHEMA).replace_schema_metadata({KERNELS_KEY: blas_kernels()})
+    return pa.table(samples, schema=SAMPLES_SCHEMA), per_scene
 
+
+KERNELS_KEY = "physcene.kernels"
 
 # deterministic per scene, so a retry after a dead worker returns the same rows
 _infer_chunk_task = ray.remote(max_retries=3, num_returns=2)(infer_chunk)
@@ -254,21 +259,45 @@ def run_vision(cfg: Config, name: str = "test", progress: bool = True) -> tuple[
                 store.write_parquet(ray.get(s_ref), samples_path)
                 store.write_parquet(ray.get(done[0]), scenes_path)
                 bar.update(b - a)
-    samples, scenes, taken = [], [], np.zeros(len(ids), bool)
-    for a, b in _stored_chunks(folder):  # by start: the assigned ranges come out in scene order
-        mine = [ids[i] for i in range(a, min(b, len(ids))) if not taken[i]]
-        if not mine:
-            continue
-        taken[a:b] = True
+    samples, scenes = [], []
+    for (a, b), mine in _chunks_read(folder, ids):
         keep = pa.array(mine)
         samples_path, scenes_path = _chunk_paths(folder, a, b)
         s = pq.read_table(samples_path, schema=SAMPLES_SCHEMA)
         r = pq.read_table(scenes_path, schema=SCENES_SCHEMA)
         samples.append(s.filter(pc.is_in(s.column("scene_id"), value_set=keep)))
         scenes.append(r.filter(pc.is_in(r.column("scene_id"), value_set=keep)))
-    if not taken.all():  # a chunk file vanished between the plan and the read (another process cleaning)
-        raise RuntimeError(f"vision {name}: {int((~taken).sum())} scenes have no stored chunk in {folder}")
+    n_read = sum(s.num_rows for s in scenes)
+    if n_read < len(ids):  # a chunk file vanished between the plan and the read (another process cleaning)
+        raise RuntimeError(f"vision {name}: {len(ids) - n_read} scenes have no stored chunk in {folder}")
     return pa.concat_tables(samples), pa.concat_tables(scenes)
+
+
+def _chunks_read(folder: Path, ids: list[str]):
+    """((a, b), the scene ids read from it) for each stored chunk that run_vision reads: each scene from
+    the first chunk (by start) that holds it."""
+    taken = np.zeros(len(ids), bool)
+    for a, b in _stored_chunks(folder):  # by start: the assigned ranges come out in scene order
+        mine = [ids[i] for i in range(a, min(b, len(ids))) if not taken[i]]
+        if mine:
+            taken[a:b] = True
+            yield (a, b), mine
+
+
+def kernels_tags(cfg: Config, names) -> dict[str, str]:
+    """{'vision_kernels.<set>': the kernels (tasks.runtime.blas_kernels) that computed the chunks of that
+    set's posterior, ' | '-joined if more than one}, for a flow's MLflow run: a posterior resumed on a node
+    of another CPU family shows two. 'unknown' for chunks stored before this was recorded."""
+    out = {}
+    for name in names:
+        folder = vision_dir(cfg, name)
+        ids = stimuli.read_dataset(cfg, name, columns=["scene_id"]).column(0).to_pylist()
+        seen = set()
+        for (a, b), _ in _chunks_read(folder, ids):
+            meta = pq.read_schema(_chunk_paths(folder, a, b)[1]).metadata or {}
+            seen.add(meta.get(KERNELS_KEY.encode(), b"unknown").decode())
+        out[f"vision_kernels.{name}"] = " | ".join(sorted(seen))
+    return out
 
 
 _NAMED: set[str] = set()  # the posteriors (posterior_digest) whose unread scenes this process has named

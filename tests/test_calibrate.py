@@ -86,6 +86,11 @@ def test_the_full_ipe_can_be_fitted_on_its_posterior_samples(tmp_path, ray_sessi
     assert "(of the full IPE (Bayesian vision); 4 scenes, 2 runs per cell)" in calibration_text(fitted)
     other = config_from_argv([*args, "vision.steps=300", f"physics.force_scale={res['force_scale']!r}"])
     assert "vision.steps 200, here 300" in calibration_text(other)
+    from tasks.runtime import blas_kernels
+    client = MlflowClient(tracking_uri(cfg))
+    (run,) = [r for r in client.search_runs([client.get_experiment_by_name("calibrate").experiment_id])
+              if "mlflow.parentRunId" not in r.data.tags]
+    assert run.data.tags["vision_kernels.test"] == blas_kernels()  # the posterior it was fitted on
 
 
 class Loss:

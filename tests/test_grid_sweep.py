@@ -17,6 +17,7 @@ from mlflow.tracking import MlflowClient
 from conf import config_from_argv
 from tasks.grid import cell_name, run_grid, stage_dir
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
+from tasks.runtime import blas_kernels
 from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
 from tasks.store import table_digest
 from tasks.store import file_digest
@@ -80,6 +81,7 @@ def test_artifacts_and_child_runs(first_run):
     assert parent.data.params["physics.n_runs"] == "3"
     # the first run of its config: nothing to compare with, so neither changed nor unchanged
     assert (parent.data.tags["previous_run"], parent.data.tags["results_changed"]) == ("none", "none")
+    assert parent.data.tags["vision_kernels.test"] == blas_kernels()  # the workers are on this machine
     # the stimuli it read, as MLflow's own dataset inputs
     (used,) = client.get_run(parent.info.run_id).inputs.dataset_inputs
     assert (used.dataset.name, used.dataset.digest) == ("test", dataset_fingerprint(cfg, "test"))

@@ -9,6 +9,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from conf import config_from_argv
+from tasks.runtime import blas_kernels
 from tasks.stimuli import ensure_datasets, read_dataset
 from tasks.tracking import tracking_uri
 from helpers import chromium
@@ -108,6 +109,11 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
     used = [d.dataset.name for d in client.get_run(parent.info.run_id).inputs.dataset_inputs]
     assert sorted(used) == sorted({"test", "train", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4",
                                    "boundary_unstable", "transfer3", "transfer5"}), used  # each set once
+    # every set the full IPE's vision read names the kernels that computed its posterior
+    kernels = {k: v for k, v in parent.data.tags.items() if k.startswith("vision_kernels.")}
+    assert kernels == {f"vision_kernels.{s}": blas_kernels() for s in ("test", "boundary_vi1", "boundary_vi2",
+                                                                         "boundary_vi3", "boundary_vi4", "transfer3",
+                                                                         "transfer5")}, kernels
     names = [r.data.tags["mlflow.runName"] for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert "boundary: IPE (0.1, 40, x n/4)" in names and "transfer: IPE (0.1, 40, x n/4)" in names, names
 

@@ -1,4 +1,9 @@
 """The vision stage on real Ray: chunked, written as chunks return, resumed after a kill."""
+import os
+import platform
+import subprocess
+import sys
+
 import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
@@ -59,6 +64,35 @@ def test_chunks_resume_and_give_the_same_posterior(tmp_path, ray_session):
                 "render.target_sd=0.1", "vision.resolution=64"):
         assert posterior_digest(config_from_argv([f"data_root={tmp_path}", *ARGS, arg]), "test") == \
             posterior_digest(cfg, "test"), arg
+
+
+def test_each_chunk_records_the_kernels_that_computed_it(tmp_path, ray_session):
+    """A posterior resumed on a node of another CPU family can differ in the last bits (README): the
+    flows' runs show which BLAS kernels computed each set's chunks, read from the chunk files."""
+    import pyarrow.parquet as pq
+    from tasks.runtime import blas_kernels
+    from tasks.vision import KERNELS_KEY, kernels_tags
+    cfg = config_from_argv([f"data_root={tmp_path}", *ARGS, "stimuli.n_test=2", "vision.scenes_per_task=1"])
+    run_vision(cfg, "test", progress=False)
+    here = blas_kernels()  # the Ray workers run on this machine, with this environment
+    assert here.split(" ", 1)[0].split(":")[1] not in ("", "unknown", "None")  # the family OpenBLAS picked
+    assert kernels_tags(cfg, ["test"]) == {"vision_kernels.test": here}
+    first, second = sorted(vision_dir(cfg, "test").glob("chunk-*.scenes.parquet"))
+    table = pq.read_table(second)
+    pq.write_table(table.replace_schema_metadata({KERNELS_KEY: "openblas:Sandybridge Other CPU"}), second)
+    pq.write_table(pq.read_table(first).replace_schema_metadata(None), first)  # as stored before 2026-12-19
+    assert kernels_tags(cfg, ["test"]) == {"vision_kernels.test": "openblas:Sandybridge Other CPU | unknown"}
+    assert run_vision(cfg, "test", progress=False)[1].num_rows == 2  # both chunks still read
+
+
+def test_the_kernels_name_an_openblas_override():
+    """OPENBLAS_CORETYPE makes OpenBLAS use another family's kernels: the record says which, and why."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        pytest.skip("Sandybridge is an x86 kernel family")
+    env = {**os.environ, "OPENBLAS_CORETYPE": "Sandybridge"}
+    out = subprocess.run([sys.executable, "-c", "from tasks.runtime import blas_kernels; print(blas_kernels())"],
+                         env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out.startswith("openblas:Sandybridge ") and out.endswith(" OPENBLAS_CORETYPE=Sandybridge"), out
 
 
 def test_the_views_do_not_depend_on_what_the_posterior_digest_leaves_out(tmp_path):
