@@ -12,14 +12,15 @@ judges one group. Every answer is committed to DATA_ROOT/human/responses.sqlite 
 acknowledged. The admin page (progress per group) is at /admin?token=..., printed at startup. Send
 participants to /?workerId=ID (or ?PROLIFIC_PID=ID) and they get a completion code at the end.
 `export` writes the human-response CSV (scene_id,n_responses,n_fall; valid participants only) and a
-.summary.json of exclusions; format in docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
+.summary.json of exclusions, and beside the database each finished participant's completion code and
+whether they count (<db>.codes.csv, to approve submissions by); format in docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
 """
 import secrets
 import sys
 
 from conf import ConfigError
 from conf.cli import checked, help_if_asked, parse_cli
-from tasks.human_design import build_design, check_datasets, db_path, load_images
+from tasks.human_design import build_design, check_datasets, codes_path, db_path, load_images
 from tasks.preflight import check_listen, check_sqlite, check_writable, preflight
 from tasks.responses import responses_path
 from tasks.stimuli import ensure_datasets
@@ -46,6 +47,7 @@ def check_inputs(cfg, command: str):
         check_listen(cfg.human.host, cfg.human.port)
     if command == "export":  # only export writes it (serve never opens it, the analyses read it)
         check_writable("human.responses", responses_path(cfg))
+        check_writable("human.db", codes_path(cfg))  # the completion codes go beside the database
         if not db_path(cfg).is_file():  # else a mistyped path would export an empty database over the real file
             raise ConfigError(f"human.db: no response database at {db_path(cfg)}: export reads what serve "
                               f"collected; give the human.db= (or data_root=) that serve used")
@@ -70,11 +72,12 @@ def main(argv=None):
             from tasks.human_export import export_responses
             from tasks.responses import tower_digests
             s = export_responses(rs, design, responses_path(cfg), cfg.human.responses_per_group,
-                                 tower_digests(cfg, cfg.human.datasets))
+                                 tower_digests(cfg, cfg.human.datasets), codes_path(cfg))
             print(f"{s['n_valid']} valid of {s['n_sessions']} sessions ({s['n_excluded']} excluded: "
                   f"{s['excluded_by_kind'] or 'none'}); {s['n_scenes_judged']} of {s['n_scenes']} scenes judged; "
                   f"{s['groups_complete']} of {s['n_groups']} groups complete")
             print(f"wrote {responses_path(cfg)}")
+            print(f"completion codes (platform ids: keep them apart from the data): {codes_path(cfg)}")
             return s
         from tasks.human_app import make_app, make_server
         token = cfg.human.admin_token or secrets.token_urlsafe(16)

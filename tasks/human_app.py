@@ -108,7 +108,8 @@ def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_
         return endpoint
 
     def start(data):
-        token, state = store.start(data.get("participant_id"), wanted)
+        # another: true (and nothing else) once the participant has seen their earlier code and asks for more
+        token, state = store.start(data.get("participant_id"), wanted, another=data.get("another") is True)
         return {"token": token, **state}
 
     def state(data):

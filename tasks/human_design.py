@@ -52,6 +52,12 @@ def db_path(cfg: Config) -> Path:
     return Path(cfg.human.db) if cfg.human.db else human_dir(cfg) / "responses.sqlite"
 
 
+def codes_path(cfg: Config) -> Path:
+    """The completion codes' file, beside the database it comes from (it names platform ids: the operator's)."""
+    db = db_path(cfg)
+    return db.with_name(db.stem + ".codes.csv")
+
+
 def check_datasets(cfg: Config) -> None:
     """For parse_cli (and build_design): the datasets participants see are test sets (a repeated one is
     already a config error)."""

@@ -7,6 +7,10 @@ trials are not in it. Beside it, `<name>.summary.json` says who was excluded and
 number, not by platform id), and each group's progress. Both are written atomically, the summary
 first; it names the CSV's sha256, so an export killed between the two leaves no CSV (a first export)
 or a summary that the analyses see does not describe the file (tasks.responses).
+
+For the operator, not the analyses: `codes` (beside the database) lists every finished session's
+platform id, completion code, group and whether it counts, so that the platform's submissions can be
+approved against it (an excluded participant gets a code too: the page does not say who failed).
 """
 from __future__ import annotations
 
@@ -14,6 +18,7 @@ import csv
 import hashlib
 import io
 from collections import Counter
+from datetime import datetime, timezone
 from pathlib import Path
 
 from tasks import store
@@ -23,10 +28,14 @@ from tasks.human_store import ResponseStore
 from tasks.responses import HEADER, summary_path
 
 
+CODES_HEADER = ("participant_id", "completion_code", "group", "finished_utc", "status")
+
+
 def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted: int,
-                     towers: dict[str, str] | None = None) -> dict:
-    """Write the response CSV and its summary; returns the summary. `towers`: the digests of the sets
-    shown (tasks.responses.tower_digests), which the analyses check the file against."""
+                     towers: dict[str, str] | None = None, codes: Path | None = None) -> dict:
+    """Write the response CSV and its summary (and, given `codes`, the completion codes); returns the
+    summary. `towers`: the digests of the sets shown (tasks.responses.tower_digests), which the analyses
+    check the file against."""
     sessions = rs.sessions()
     # Recomputed from the answers themselves (not the flag stored at finish): the answers are the record.
     judged = [(s["order"], s["answers"], exclusion_reason(s["order"], s["answers"], design.catch_stable))
@@ -57,6 +66,20 @@ def export_responses(rs: ResponseStore, design: Design, responses: Path, wanted:
     # summary (a first export), taken as it is, unchecked against the towers shown.
     store.write_json(summary, summary_path(responses))
     store.write_text(text, responses)
+    if codes is not None:
+        store.write_text(_codes_csv(sessions, judged), codes)
     return summary
+
+
+def _codes_csv(sessions: list[dict], judged: list) -> str:
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(CODES_HEADER)
+    for s, (_, _, reason) in zip(sessions, judged):
+        if s["completion_code"]:
+            when = datetime.fromtimestamp(s["finished_at"], timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+            w.writerow([s["participant_id"], s["completion_code"], s["group"], when,
+                        "valid" if reason is None else f"excluded: {reason}"])
+    return out.getvalue()
 
 

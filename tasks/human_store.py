@@ -138,10 +138,15 @@ class ResponseStore:
         done, busy = self._loads(now, but=sid)
         return done[g] + busy[g] < wanted
 
-    def start(self, participant_id, wanted: int, now: float | None = None) -> tuple[str, dict]:
+    def start(self, participant_id, wanted: int, now: float | None = None,
+              another: bool = False) -> tuple[str | None, dict]:
         """(token, state): this participant's own unfinished session if it may go on (a closed tab, another
         browser: the id is all they have), else a new one on the least-complete open group they have not
-        done. Resuming issues a new token, so an older tab of that session stops answering."""
+        done. Resuming issues a new token, so an older tab of that session stops answering.
+
+        A participant who has finished a group and has none under way gets (None, {"finished": [{group,
+        completion_code}, ...]}) and no new session unless `another`: one who opens the link again (a new
+        tab, a lost code) sees their code instead of silently starting another group."""
         pid = validate_participant_id(participant_id)
         now = time.time() if now is None else now
         token = secrets.token_urlsafe(32)
@@ -152,6 +157,10 @@ class ResponseStore:
             if mine is not None and self._has_room(*mine, wanted, now):
                 self.db.execute("UPDATE sessions SET token_hash=?, last_seen=? WHERE id=?", (_hash(token), now, mine[0]))
                 return token, self._state(token)
+            finished = self.db.execute("SELECT group_index, completion_code FROM sessions WHERE "
+                                       "upper(participant_id)=? AND finished IS NOT NULL ORDER BY id", (pid,)).fetchall()
+            if finished and not another:
+                return None, {"finished": [{"group": g, "completion_code": c} for g, c in finished]}
             taken = {g for (g,) in self.db.execute("SELECT group_index FROM sessions WHERE upper(participant_id)=?",
                                                    (pid,))}
             done, busy = self._loads(now)
@@ -240,10 +249,11 @@ class ResponseStore:
     def sessions(self) -> list[dict]:
         """Every session with its answers by position (for the export)."""
         with self._lock:
-            rows = self.db.execute("SELECT id, participant_id, group_index, trial_order, finished FROM sessions "
-                                   "ORDER BY id").fetchall()
+            rows = self.db.execute("SELECT id, participant_id, group_index, trial_order, finished, completion_code "
+                                   "FROM sessions ORDER BY id").fetchall()
             return [{"session": sid, "participant_id": pid, "group": g, "order": json.loads(order),
-                     "finished": fin is not None, "answers": self._answers(sid)} for sid, pid, g, order, fin in rows]
+                     "finished": fin is not None, "finished_at": fin, "completion_code": code,
+                     "answers": self._answers(sid)} for sid, pid, g, order, fin, code in rows]
 
 
 __all__ = ["ResponseStore", "ProtocolError", "SessionError", "DuplicateError"]

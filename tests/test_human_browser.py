@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from conf import config_from_argv
-from tasks.human_design import build_design, db_path
+from tasks.human_design import build_design, codes_path, db_path
 from tasks.responses import responses_path
 from tasks.human_export import summary_path
 from tasks.responses import tower_digests
@@ -122,10 +122,24 @@ def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
             trial = by_key[src.rsplit("/", 1)[1].removesuffix(".png")]
             seen.append(trial)
             a = right[trial]
-            if i % 2:  # both ways of answering: keys and buttons
+            button = "btn-fall" if a == "fall" else "btn-stand"
+            if i == 1:  # a keyboard user's button keeps the focus from one picture to the next
+                assert page.evaluate("document.activeElement.id") == used
+            if i == 0:  # Tab to a button and Enter, as with the keyboard alone
+                page.focus(f"#{button}")
+                page.keyboard.press("Enter")
+                used = button
+            elif i == 2:  # the server out of reach: told so, nothing recorded; then the same answer again
+                page.route("**/api/answer", lambda route: route.abort())
+                page.keyboard.press("F" if a == "fall" else "J")
+                page.wait_for_selector("#message:not([hidden])", timeout=10_000)
+                assert "cannot be reached" in page.inner_text("#message")
+                page.unroute("**/api/answer")
+                page.keyboard.press("F" if a == "fall" else "J")
+            elif i % 2:  # both ways of answering: keys and buttons
                 page.keyboard.press("F" if a == "fall" else "J")
             else:
-                page.click("#btn-fall" if a == "fall" else "#btn-stand")
+                page.click(f"#{button}")
         page.wait_for_selector("#done:not([hidden])", timeout=10_000)
         code = page.inner_text("#completion-code").strip()
         page.screenshot(path=str(Path(cfg.data_root) / "done.png"))
@@ -136,6 +150,10 @@ def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
     rs = ResponseStore(db_path(cfg), design, cfg.seed)
     (row,) = rs.db.execute("SELECT completion_code, exclusion FROM sessions WHERE participant_id='BROWSER1'")
     assert row == (code, None)
+    # the retried answer's time included the wait for the server: not recorded; every other one is
+    rts = dict(rs.db.execute("SELECT position, rt_ms FROM answers JOIN sessions ON session_id = id "
+                             "WHERE participant_id='BROWSER1'"))
+    assert rts[2] is None and all(isinstance(rts[p], int) for p in range(14) if p != 2), rts
     rs.close()
     human_experiment.main(["export", f"data_root={cfg.data_root}", *SMALL])
     rows = read_responses(responses_path(cfg))
@@ -145,6 +163,22 @@ def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
     summary = json.loads(summary_path(responses_path(cfg)).read_text())
     assert summary["n_valid"] >= 1
     assert summary["towers"] == tower_digests(cfg, cfg.human.datasets) != {}  # what the analyses check
+    # the code the page showed, in the operator's list beside the database, against this id
+    assert f"BROWSER1,{code},0," in codes_path(cfg).read_text()
+
+    # the link again in a new tab (a lost code): the code, and no other group unless asked for
+    with chromium() as browser:
+        page = browser.new_page()
+        page.goto(base + "/?workerId=BROWSER1")
+        page.click("#start")
+        page.wait_for_selector("#again:not([hidden])", timeout=10_000)
+        assert page.inner_text("#earlier-codes").strip() == code
+        page.click("#another")  # this small design has one group, done already
+        page.wait_for_selector("#message:not([hidden])", timeout=10_000)
+        assert "no group left for this participant id" in page.inner_text("#message")
+    rs = ResponseStore(db_path(cfg), design, cfg.seed)
+    assert rs.db.execute("SELECT COUNT(*) FROM sessions WHERE participant_id='BROWSER1'").fetchone() == (1,)
+    rs.close()
 
 
 def test_the_server_refuses_what_it_must(served):

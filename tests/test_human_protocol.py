@@ -1,5 +1,7 @@
 """The behavioural experiment's rules: grouping, catch trials, exclusion, assignment, validation, and the
 answer store on a real SQLite file (including a real crash of a writing process)."""
+import csv
+import re
 import subprocess
 import sys
 import textwrap
@@ -137,8 +139,8 @@ def test_pick_group_fills_the_least_complete_group_first():
 
 # ------------------------------------------------------------------ the store on a real SQLite file
 
-def run_group(rs, design, pid, wanted=3, wrong_catch=False, fall=lambda t: True):
-    token, st = rs.start(pid, wanted)
+def run_group(rs, design, pid, wanted=3, wrong_catch=False, fall=lambda t: True, another=False):
+    token, st = rs.start(pid, wanted, another=another)
     order = _order(rs, token)
     for pos, t in enumerate(order):
         if t in design.catch_stable:
@@ -166,10 +168,13 @@ def test_store_balances_groups_and_refuses_duplicates(tmp_path):
     with pytest.raises(DuplicateError, match="finished"):
         rs.answer(token, 13, "fall")
     # the same participant never gets a group twice, and is turned away once all are done
-    seen = {g} | {run_group(rs, d, "W6")[1], run_group(rs, d, "W6")[1]}
+    seen = {g} | {run_group(rs, d, "W6", another=True)[1], run_group(rs, d, "W6", another=True)[1]}
     assert seen == {0, 1, 2}
+    token, st = rs.start("W6", 3)  # the link again, without asking for another group: the codes
+    assert token is None and sorted(f["group"] for f in st["finished"]) == [0, 1, 2]
+    assert all(f["completion_code"].startswith("PHYS-") for f in st["finished"])
     with pytest.raises(DuplicateError, match="no group left"):
-        rs.start("W6", 3)
+        rs.start("W6", 3, another=True)
 
 
 def test_answers_are_bound_to_the_session_token(tmp_path):
@@ -195,10 +200,17 @@ def test_answers_are_bound_to_the_session_token(tmp_path):
 def test_exclusions_and_export(tmp_path):
     d = toy_design()
     rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
-    run_group(rs, d, "good", fall=lambda t: int(t[-1]) % 2 == 0)
-    run_group(rs, d, "bad", wrong_catch=True)
+    _, g_good, r_good = run_group(rs, d, "good", fall=lambda t: int(t[-1]) % 2 == 0)
+    _, g_bad, r_bad = run_group(rs, d, "bad", wrong_catch=True)
     rs.start("quitter", 80)
-    s = export_responses(rs, d, tmp_path / "out" / "human.csv", wanted=80)
+    s = export_responses(rs, d, tmp_path / "out" / "human.csv", wanted=80, codes=tmp_path / "r.codes.csv")
+    # the operator's list: every finished session's id and the code its page showed, and whether it counts
+    with open(tmp_path / "r.codes.csv", newline="") as f:
+        codes = list(csv.DictReader(f))
+    assert [(c["participant_id"], c["completion_code"], int(c["group"])) for c in codes] == \
+        [("GOOD", r_good["completion_code"], g_good), ("BAD", r_bad["completion_code"], g_bad)]
+    assert codes[0]["status"] == "valid" and codes[1]["status"].startswith("excluded: catch trials failed")
+    assert all(re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", c["finished_utc"]) for c in codes)
     assert (s["n_sessions"], s["n_valid"], s["n_excluded"]) == (3, 1, 2)
     assert s["excluded_by_kind"] == {"catch trials failed": 1, "unfinished": 1}
     assert "good" not in str(s) and "bad" not in str(s["excluded"])  # platform ids stay in the database
@@ -295,7 +307,7 @@ def test_ids_stored_before_they_were_upper_cased_are_the_same_participant(tmp_pa
     for pos in range(14):
         rs.answer(t, pos, _right_or_fall(rs, d, t, pos))
     with pytest.raises(DuplicateError, match="no group left"):
-        rs.start("ABC", 80)
+        rs.start("ABC", 80, another=True)
 
 
 def test_a_participant_comes_back_to_their_own_session(tmp_path):
@@ -313,7 +325,11 @@ def test_a_participant_comes_back_to_their_own_session(tmp_path):
     for pos in range(2, 14):
         rs.answer(t2, pos, _right_or_fall(rs, d, t2, pos))
     assert rs.state(t2)["done"]  # a reload after the end shows the code again
-    t3, st3 = rs.start("w1A", 80)  # finished: the next group is a new session
+    code = rs.state(t2)["completion_code"]
+    # the link again in a new tab (no token): no new group behind their back, their code instead
+    assert rs.start("w1A", 80) == (None, {"finished": [{"group": st["group"], "completion_code": code}]})
+    assert len(rs.sessions()) == 1
+    t3, st3 = rs.start("w1A", 80, another=True)  # asked for another: a new session on another group
     assert st3["group"] != st["group"] and st3["next"] == 0
     assert len(rs.sessions()) == 2
 

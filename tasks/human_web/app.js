@@ -7,17 +7,25 @@
   const BLANK_MS = 200; // a short blank between pictures, so one does not run into the next
   let session = null;   // {token, images, next, n_trials}
   let shownAt = 0, busy = false;
+  let refocus = null;   // the answer button that had the keyboard focus: it gets it back on the next picture
+  let retried = false;  // the answer did not reach the server: its response time includes the wait, so none is sent
 
   function show(id) {
-    for (const s of ["intro", "trial", "done"]) $(s).hidden = s !== id;
+    for (const s of ["intro", "again", "trial", "done"]) $(s).hidden = s !== id;
   }
   function message(text) {
     $("message").textContent = text || "";
     $("message").hidden = !text;
   }
   async function post(path, body) {
-    const r = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
-                                  body: JSON.stringify(body) });
+    let r;
+    try {
+      r = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
+                              body: JSON.stringify(body) });
+    } catch (e) { // no answer at all (offline, the server restarting): nothing was recorded
+      throw Object.assign(new Error("The server cannot be reached right now: please check your connection " +
+                                    "and answer again."), { status: 0 });
+    }
     const data = await r.json().catch(() => ({ error: "the server did not answer properly" }));
     if (!r.ok) throw Object.assign(new Error(data.error || ("error " + r.status)), { status: r.status });
     return data;
@@ -37,6 +45,7 @@
     img.onload = () => setTimeout(() => {
       img.classList.remove("blank");
       shownAt = performance.now();
+      retried = false;
       setButtons(true);
       busy = false;
     }, BLANK_MS);
@@ -48,14 +57,20 @@
     $("btn-fall").disabled = !on;
     $("btn-stand").disabled = !on;
     document.body.dataset.ready = on ? "1" : "0"; // lets tests (and people) see when a picture is up
+    if (on && refocus) { // disabling the button took the focus away: a keyboard user keeps their place
+      refocus.focus();
+      refocus = null;
+    }
   }
   async function answer(value) {
     if (!session || busy || $("trial").hidden || $("btn-fall").disabled) return;
     busy = true;
+    const focused = document.activeElement;
+    refocus = focused === $("btn-fall") || focused === $("btn-stand") ? focused : null;
     setButtons(false);
     try {
       const r = await post("/api/answer", { token: session.token, position: session.next, answer: value,
-                                            rt_ms: Math.round(performance.now() - shownAt) });
+                                            rt_ms: retried ? null : Math.round(performance.now() - shownAt) });
       message("");
       if (r.done) return finish(r.completion_code);
       session.next = r.next;
@@ -69,9 +84,21 @@
         return show("intro");
       }
       if (e.status === 409 || e.status === 403) return resume();
+      if (e.status === 0) retried = true;
       busy = false;
       setButtons(true);
     }
+  }
+  function again(finished) {
+    // this id finished a group before and has none under way: its code(s), and the choice to do another
+    $("earlier-codes").textContent = finished.map((f) => f.completion_code).join(", ");
+    show("again");
+  }
+  async function start(another) {
+    const r = await post("/api/start", { participant_id: $("participant-id").value.trim(), another });
+    message("");
+    if (!r.token) return again(r.finished);
+    begin(r.token, r);
   }
   function begin(token, state) {
     sessionStorage.setItem("token", token);
@@ -104,13 +131,21 @@
       ev.preventDefault();
       $("start").disabled = true;
       try {
-        const r = await post("/api/start", { participant_id: $("participant-id").value.trim() });
-        message("");
-        begin(r.token, r);
+        await start(false);
       } catch (e) {
         message(e.message);
       } finally {
         $("start").disabled = false;
+      }
+    });
+    $("another").addEventListener("click", async () => {
+      $("another").disabled = true;
+      try {
+        await start(true);
+      } catch (e) {
+        message(e.message);
+      } finally {
+        $("another").disabled = false;
       }
     });
     for (const b of [$("btn-fall"), $("btn-stand")]) b.addEventListener("click", () => answer(b.dataset.answer));
