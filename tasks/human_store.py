@@ -51,6 +51,9 @@ CREATE TABLE IF NOT EXISTS answers (
 """
 
 
+START_HOLD_S = 600.0  # s: how long a session with no answer yet holds its place (then human.session_timeout_min)
+
+
 def _hash(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
@@ -116,24 +119,34 @@ class ResponseStore:
 
     # -------------------------------------------------------------- participants
 
+    def _live(self, now: float) -> tuple[str, tuple]:
+        """SQL condition (and its parameters) for a session under way that holds a place in its group:
+        unfinished and seen within the timeout, or, before its first answer, within START_HOLD_S of it.
+        Starting costs nothing and needs no answer, so a session that never answers lets its place go
+        soon: else a script starting sessions under made-up ids could hold every group for the timeout."""
+        return ("finished IS NULL AND last_seen > CASE WHEN EXISTS (SELECT 1 FROM answers "
+                "WHERE answers.session_id = sessions.id) THEN ? ELSE ? END",
+                (now - self.timeout_s, now - min(self.timeout_s, START_HOLD_S)))
+
     def _loads(self, now: float, but: int | None = None) -> tuple[list[int], list[int]]:
-        """(valid finished, live unfinished) sessions per group; live: seen within the timeout. `but`: a
-        session not to count as live (the one asking)."""
+        """(valid finished, live unfinished) sessions per group (live: _live). `but`: a session not to
+        count as live (the one asking)."""
         n = len(self.design.groups)
         done, busy = [0] * n, [0] * n
         for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NOT NULL "
                                     "AND exclusion IS NULL GROUP BY group_index"):
             done[g] = c
-        for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NULL "
-                                    "AND last_seen > ? AND id IS NOT ? GROUP BY group_index",
-                                    (now - self.timeout_s, but)):
+        live, args = self._live(now)
+        for g, c in self.db.execute(f"SELECT group_index, COUNT(*) FROM sessions WHERE {live} AND id IS NOT ? "
+                                    "GROUP BY group_index", (*args, but)):
             busy[g] = c
         return done, busy
 
     def _has_room(self, sid: int, g: int, last_seen: float, wanted: int, now: float) -> bool:
         """A live session keeps its place; a timed-out one gave it up, and may go on only while its group
         is still short of `wanted` counting the others under way (so no group collects more)."""
-        if last_seen > now - self.timeout_s:
+        live, args = self._live(now)
+        if self.db.execute(f"SELECT 1 FROM sessions WHERE id=? AND {live}", (sid, *args)).fetchone():
             return True
         done, busy = self._loads(now, but=sid)
         return done[g] + busy[g] < wanted
@@ -211,7 +224,8 @@ class ResponseStore:
             if finished is not None:
                 raise DuplicateError("this group is already finished; answers cannot be changed")
             if wanted is not None and not self._has_room(sid, g, last_seen, wanted, now):
-                raise ClosedError(f"this session was idle for more than {self.timeout_s / 60:g} minutes and its "
+                raise ClosedError(f"this session was idle for more than {self.timeout_s / 60:g} minutes (or "
+                                  f"{min(self.timeout_s, START_HOLD_S) / 60:g} before its first answer) and its "
                                   "group's places have since been taken by others: thank you for your time")
             position = validate_position(position, n_answered, len(order))
             self.db.execute("INSERT INTO answers VALUES (?, ?, ?, ?, ?, ?)",
@@ -240,8 +254,9 @@ class ResponseStore:
             for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE exclusion IS NOT NULL "
                                         "GROUP BY group_index"):
                 excluded[g] = c
-            for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NULL "
-                                        "AND last_seen <= ? GROUP BY group_index", (now - self.timeout_s,)):
+            live, args = self._live(now)
+            for g, c in self.db.execute(f"SELECT group_index, COUNT(*) FROM sessions WHERE finished IS NULL "
+                                        f"AND NOT ({live}) GROUP BY group_index", args):
                 idle[g] = c
         return [{"group": g, "valid": done[g], "excluded": excluded[g], "in_progress": busy[g], "idle": idle[g],
                  "wanted": wanted} for g in range(len(done))]

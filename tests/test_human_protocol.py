@@ -284,6 +284,27 @@ def test_no_group_collects_more_than_it_wants(tmp_path):
         rs.start("R", 3, now=150)
 
 
+def test_a_session_that_never_answers_lets_its_place_go_soon(tmp_path):
+    """Starting needs no answer: sessions started under made-up ids (a script) hold their places for
+    START_HOLD_S only, not the hour an answering participant keeps."""
+    from tasks.human_store import START_HOLD_S
+    d = toy_design(ids=IDS[:10])  # one group
+    rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7, timeout_s=3600)
+    t0 = rs.start("P0", 3, now=0)[0]
+    rs.answer(t0, 0, "fall", wanted=3, now=0)
+    t1 = rs.start("P1", 3, now=0)[0]
+    rs.start("P2", 3, now=0)
+    with pytest.raises(DuplicateError, match="being judged by others"):
+        rs.start("P3", 3, now=START_HOLD_S - 1)
+    later = START_HOLD_S + 1
+    rs.start("P3", 3, now=later), rs.start("P4", 3, now=later)  # P1 and P2's places, given up
+    with pytest.raises(DuplicateError, match="being judged by others"):
+        rs.start("P5", 3, now=later)  # P0 answered: its place holds for the hour
+    assert [(r["in_progress"], r["idle"]) for r in rs.progress(3, now=later)] == [(3, 2)]
+    with pytest.raises(ClosedError, match="before its first answer"):
+        rs.answer(t1, 0, "fall", wanted=3, now=later)
+
+
 def test_an_idle_session_may_finish_while_its_group_has_room(tmp_path):
     d = toy_design(ids=IDS[:10])
     rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7, timeout_s=60)
