@@ -16,7 +16,7 @@ from conf import Config, ConfigError
 from tasks import store
 from tasks.grid import MODEL_NAMES, cell_accuracy, human_correlation, run_grid
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
-from tasks.responses import human_fall_proportions
+from tasks.responses import human_fall_proportions, read_responses
 from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
 from tasks.tables import grid_markdown, heatmap_png, published_table1, published_table1_corr, rows_csv
 from tasks.tracking import FlowRun
@@ -104,7 +104,10 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
         "tables": ours, "vision": vision,
         "predictions": store.table_digest(predictions, ["model", "force_scale", "sigma", "phi", "scene_id"])})
     folder = Path(cfg.data_root) / "reports" / "grid_sweep" / cfg.digest()
-    files = write_report(cfg, folder, grids, predictions, human_path if human is not None else None, vision)
+    judged = _judged(human_path, stable) if human is not None else None
+    if judged is not None:
+        run.log_metrics({"human_scenes_judged": judged["scenes"], "human_responses": judged["responses"]})
+    files = write_report(cfg, folder, grids, predictions, human_path if human is not None else None, vision, judged)
     for (model, label), rows in grids.items():
         for r in rows:
             params = {"model": model, "force": label, "force_scale": force_scales(cfg)[label],
@@ -119,6 +122,13 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
             "human": str(human_path) if human is not None else None, "folder": folder}
 
 
+def _judged(human_path: Path, stable: dict) -> dict:
+    """How much of the test set the human-response file covers: the correlations rest on those scenes."""
+    n = [k for sid, k, _ in read_responses(human_path) if sid in stable and k]
+    return {"scenes": len(n), "of": len(stable), "responses": sum(n), "min": min(n, default=0),
+            "max": max(n, default=0)}
+
+
 def _scene_counts(grids: dict) -> str:
     """'N test scenes', or per grid when they differ (the full IPE leaves out scenes its vision could not
     read)."""
@@ -129,7 +139,7 @@ def _scene_counts(grids: dict) -> str:
 
 
 def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, human_path,
-                 vision: dict | None = None) -> dict[str, Path]:
+                 vision: dict | None = None, judged: dict | None = None) -> dict[str, Path]:
     published = published_table1()
     calibrated = cfg.physics.force_scale
     all_rows = [{"model": m, "force": l, **r} for (m, l), rows in grids.items() for r in rows]
@@ -157,8 +167,17 @@ def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, 
                                     digits=2, bound=published_table1_corr()))
             md.append(grid_markdown(rows, "human_r_p_fall", f"{name}, {label} force: Pearson r with humans, "
                                     "IPE response = p_fall", digits=2))
-    md.append(f"Human responses: {human_path}" if human_path is not None else
-              "Human responses: none configured (human.responses), so no human figures are shown.")
+    if human_path is None:
+        md.append("Human responses: none configured (human.responses), so no human figures are shown.")
+    else:
+        line = f"Human responses: {human_path}"
+        if judged is not None:
+            line += (f": {judged['scenes']} of the {judged['of']} test scenes judged, {judged['responses']} valid "
+                     f"responses in all ({judged['min']} to {judged['max']} a scene); each r is over the judged "
+                     f"scenes its model predicted.")
+            if judged["scenes"] < judged["of"]:
+                line += " Only part of the test set is judged: the correlations rest on those scenes alone."
+        md.append(line)
     files = {
         "table1_md": store.write_text("\n".join(md) + "\n", folder / "table1.md"),
         "table1_csv": store.write_text(rows_csv(all_rows), folder / "table1.csv"),

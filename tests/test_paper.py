@@ -127,8 +127,20 @@ def test_human_rows_and_correlations_appear_with_a_response_file(with_humans):
     table1 = out["exp1"]["files"]["table1_md"].read_text()
     assert "Pearson r with humans, IPE response = fraction of blocks moved" in table1
     assert "Pearson r with humans, IPE response = p_fall" in table1
+    n = len(out["exp1"]["stable"])  # every test scene judged, 10 responses each, as the file says
+    assert f"{n} of the {n} test scenes judged, {10 * n} valid responses in all (10 to 10 a scene)" in table1
+    assert "Only part of the test set" not in table1
     human_row = next(r for r in out["exp4"]["rows"] if r["model"] == "Human")
     assert 0 <= human_row["transfer3"] <= 100 and human_row["test"] == human_row["test"]  # judged, not NaN
+
+
+def test_a_partly_collected_response_file_says_what_its_correlations_rest_on(tmp_path):
+    from tasks.experiment1 import _judged
+    path = tmp_path / "h.csv"
+    path.write_text("scene_id,n_responses,n_fall\ntest-000000,3,1\ntest-000001,0,0\ntest-000002,80,70\n"
+                    "transfer3-000000,9,9\n")
+    stable = {"test-000000": True, "test-000001": False, "test-000002": False, "test-000003": True}
+    assert _judged(path, stable) == {"scenes": 2, "of": 4, "responses": 83, "min": 3, "max": 80}
 
 
 def test_without_human_data_no_human_number_is_shown(with_humans):
