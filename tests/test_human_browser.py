@@ -115,6 +115,7 @@ def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
         assert "Press F" in intro and "Press J" in intro
         assert page.input_value("#participant-id") == "BROWSER1"  # taken from the platform's link
         page.click("#start")
+        used = None  # the button answered with by keyboard focus on the first picture
         for i in range(14):
             page.wait_for_selector("body[data-ready='1']", timeout=10_000)
             assert page.inner_text("#progress") == f"Picture {i + 1} of 14"
