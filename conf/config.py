@@ -7,6 +7,7 @@ every value is checked (type, range, allowed choices) before any work starts.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import json
 import math
@@ -81,10 +82,14 @@ class RenderConf:
 @dataclass(frozen=True)
 class StimuliConf:
     datasets: tuple = _f(DATASET_NAMES, "datasets make_stimuli writes", choices=DATASET_NAMES)
-    n_test: int = _f(1000, "Experiment 1 test set: 4-block towers, exactly half stable", min=2)
-    n_train: int = _f(200_000, "training pool: 4-block towers, natural stable fraction", min=1)
-    n_boundary: int = _f(100, "towers per boundary set (stable, visual instability 1..4; and barely unstable)", min=1)
-    n_transfer: int = _f(200, "towers per transfer set (3 and 5 blocks), exactly half stable", min=2)
+    # upper bounds far past the paper's (50x its pool, 1,000x its test set): planning a set's shards of a
+    # mistyped 1e12 took minutes and gigabytes before any message
+    n_test: int = _f(1000, "Experiment 1 test set: 4-block towers, exactly half stable", min=2, max=1_000_000)
+    n_train: int = _f(200_000, "training pool: 4-block towers, natural stable fraction", min=1, max=10_000_000)
+    n_boundary: int = _f(100, "towers per boundary set (stable, visual instability 1..4; and barely unstable)",
+                         min=1, max=1_000_000)
+    n_transfer: int = _f(200, "towers per transfer set (3 and 5 blocks), exactly half stable", min=2,
+                         max=1_000_000)
     chunk_size: int = _f(1000, "scenes per Ray task and per Parquet shard", min=1)
 
 
@@ -269,6 +274,27 @@ def _hints(cls) -> dict:
 _SCIENTIFIC = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+")
 
 
+class _Loader(yaml.SafeLoader):
+    """PyYAML's YAML 1.1 without its octal and base-60 numbers: `vision.steps=0100` was 64 and
+    `human.port=20:00:00` 72000. Such text stays text here, so a number key refuses it (_check_scalar)."""
+
+
+_INT, _FLOAT = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+_Loader.yaml_implicit_resolvers = {first: [(tag, rx) for tag, rx in resolvers if tag not in (_INT, _FLOAT)]
+                                   for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_Loader.add_implicit_resolver(_INT, re.compile(r"^(?:[-+]?0b[0-1_]+|[-+]?(?:0|[1-9][0-9_]*)|[-+]?0x[0-9a-fA-F_]+)$"),
+                              list("-+0123456789"))
+_Loader.add_implicit_resolver(_FLOAT, re.compile(r"^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+][0-9]+)?"
+                                                 r"|\.[0-9_]+(?:[eE][-+][0-9]+)?|[-+]?\.(?:inf|Inf|INF)"
+                                                 r"|\.(?:nan|NaN|NAN))$"), list("-+0123456789."))
+# what YAML 1.1 would have read as octal (a leading zero) or base 60 (a:b): named in the error
+_OLD_NUMBER = re.compile(r"[-+]?(0[0-9_]+|[0-9][0-9_]*(:[0-5]?[0-9])+(\.[0-9_]*)?)")
+
+
+def _yaml(text: str):
+    return yaml.load(text, Loader=_Loader)
+
+
 @dataclass(frozen=True)
 class Typed:
     """A command-line value as YAML read it, with the text as typed: a string-valued key takes the text
@@ -305,12 +331,14 @@ def _check_scalar(key: str, value, typ, meta: dict):
         value = float(value)
         if typ is int and value.is_integer():
             value = int(value)
+    old = " (a leading zero or a:b is not a decimal number: write it in decimal digits)" \
+        if isinstance(value, str) and _OLD_NUMBER.fullmatch(value.strip()) else ""
     if typ is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+            raise ConfigError(f"{key}: expected an integer, got {value!r}{old}")
     elif typ is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+            raise ConfigError(f"{key}: expected a number, got {value!r}{old}")
         if not math.isfinite(value):
             raise ConfigError(f"{key}: expected a finite number, got {value!r}")
         value = float(value)
@@ -350,7 +378,8 @@ def _build(cls, data: dict, prefix: str):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"unknown key {prefix}{unknown[0]}; keys here: {', '.join(prefix + k for k in fields)}")
+        raise ConfigError(f"unknown key {prefix}{unknown[0]}{_did_you_mean(cls, unknown[0], prefix)}; keys here: "
+                          f"{', '.join(prefix + k for k in fields)}")
     kwargs = {}
     for name, value in data.items():
         f, typ, key = fields[name], hints[name], prefix + name
@@ -371,6 +400,19 @@ def _build(cls, data: dict, prefix: str):
         else:
             kwargs[name] = _check_scalar(key, value, typ, f.metadata)
     return cls(**kwargs)
+
+
+def _did_you_mean(cls, name: str, prefix: str) -> str:
+    """' (did you mean X?)': a close spelling here, or the same name in a section below (n_runs ->
+    physics.n_runs), or a close section name at the top (gird.sigma -> grid)."""
+    here = [f.name for f in dataclasses.fields(cls)]
+    close = difflib.get_close_matches(name, here, n=1, cutoff=0.75)
+    if close:
+        return f" (did you mean {prefix}{close[0]}?)"
+    hints = _hints(cls)
+    below = [f"{prefix}{f}.{name}" for f in here if dataclasses.is_dataclass(hints[f])
+             and name in {g.name for g in dataclasses.fields(hints[f])}]
+    return f" (did you mean {below[0]}?)" if below else ""
 
 
 def _merge(base: dict, extra: dict) -> dict:
@@ -395,7 +437,7 @@ def parse_overrides(args: list[str]) -> dict:
         if not key:
             raise ConfigError(f"argument {arg!r}: empty key")
         try:
-            value = yaml.safe_load(raw) if raw != "" else ""
+            value = _yaml(raw) if raw != "" else ""
         except yaml.YAMLError as e:  # an error for every key but a text one, which takes the text
             value = Unreadable(f"{raw!r}: {e.problem}")
         text = raw.strip()  # a text key takes the text as typed (see Typed), even `a: b` or `[::1]:6379`
@@ -456,10 +498,12 @@ def _validate(cfg: Config) -> Config:
         raise ConfigError(f"physics.dt ({ph.dt:g} s) must be <= 1 / physics.force_hz ({1 / ph.force_hz:g} s): "
                           "the force's direction is redrawn at most once a step")
     for axis in ("sigma", "phi"):  # cell files are named by %g of each value (6 significant digits): a
-        for x in getattr(cfg.grid, axis):  # finer value would reuse the file of another, seeded otherwise
-            if float(f"{x:g}") != x:
-                raise ConfigError(f"grid.{axis}: {x!r} has more than 6 significant digits, which name its cell "
-                                  f"({x:g}); give at most 6")
+        # finer value would reuse the file of another, seeded otherwise (the chosen cell's too)
+        for key, xs in ((f"grid.{axis}", getattr(cfg.grid, axis)), (f"grid.chosen_{axis}", [getattr(cfg.grid, f"chosen_{axis}")])):
+            for x in xs:
+                if float(f"{x:g}") != x:
+                    raise ConfigError(f"{key}: {x!r} has more than 6 significant digits, which name its cell "
+                                      f"({x:g}); give at most 6")
     for section, name in (("grid", "sigma"), ("grid", "phi"), ("grid", "models"), ("grid", "forces"),
                           ("stimuli", "datasets"), ("cnn", "networks"), ("cnn", "sizes")):
         if not getattr(getattr(cfg, section), name):
@@ -476,7 +520,7 @@ def load_config(profile: str = "laptop", overrides: dict | list[str] | None = No
     """The profile's YAML merged with overrides (a nested dict or `key=value` strings), checked."""
     if profile not in PROFILES:
         raise ConfigError(f"profile: {profile!r} is not a profile; choose from {', '.join(PROFILES)}")
-    data = yaml.safe_load((CONF_DIR / f"{profile}.yaml").read_text()) or {}
+    data = _yaml((CONF_DIR / f"{profile}.yaml").read_text()) or {}
     if isinstance(overrides, list):
         overrides = parse_overrides(overrides)
     data = _merge(data, overrides or {})

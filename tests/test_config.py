@@ -69,6 +69,18 @@ def test_overrides_dotted_keys_and_lists():
     ("human.port.x=1", ["human.port: is a value, not a section"]),
     ("physics.force_scale=.inf", ["physics.force_scale", "finite"]),
     ("stimuli.n_train=2.5e0", ["stimuli.n_train", "integer"]),
+    # YAML 1.1's octal and base-60 numbers: 0100 was read as 64 and 20:00:00 as 72000, silently
+    ("vision.steps=0100", ["vision.steps: expected an integer, got '0100'", "leading zero", "decimal"]),
+    ("human.port=20:00:00", ["human.port: expected an integer, got '20:00:00'"]),
+    ("seed=010", ["seed: expected an integer, got '010'"]),
+    ("grid.sigma=[0,1:00]", ["grid.sigma[1]: expected a number, got '1:00'"]),
+    # a mistyped size is refused at once: planning the shards of 1e12 scenes took minutes and gigabytes
+    ("stimuli.n_train=1e12", ["stimuli.n_train: must be <= 10000000"]),
+    ("stimuli.n_test=2000000", ["stimuli.n_test: must be <= 1000000"]),
+    # close spellings, and a key given without its section
+    ("grid.sigmaa=[0]", ["unknown key grid.sigmaa (did you mean grid.sigma?)"]),
+    ("gird.sigma=[0]", ["unknown key gird (did you mean grid?)"]),
+    ("n_runs=5", ["unknown key n_runs (did you mean physics.n_runs?)"]),
 ])
 def test_bad_values_name_the_key_and_what_is_allowed(arg, words):
     with pytest.raises(ConfigError) as e:
@@ -154,6 +166,8 @@ def test_a_profile_given_as_a_number_is_named_as_typed():
     ("physics.force_hz=200", "physics.dt (0.01 s) must be <= 1 / physics.force_hz"),
     ("grid.sigma=[0.1,0.1000001]", "grid.sigma: 0.1000001 has more than 6 significant digits"),
     ("grid.phi=[0,40.0000001]", "grid.phi: 40.0000001 has more than 6 significant digits, which name its cell (40)"),
+    ("grid.chosen_sigma=0.10000001", "grid.chosen_sigma: 0.10000001 has more than 6 significant digits"),
+    ("grid.chosen_phi=40.0000001", "grid.chosen_phi: 40.0000001 has more than 6 significant digits"),
     ("stimuli.datasets=[]", "stimuli.datasets: give at least one value"),
     ("cnn.sizes=[]", "cnn.sizes: give at least one value"),
     ("cnn.networks=[]", "cnn.networks: give at least one value")])
