@@ -20,7 +20,7 @@ import sys
 
 from conf import ConfigError
 from conf.cli import checked, help_if_asked, parse_cli
-from tasks.human_design import build_design, check_datasets, codes_path, db_path, load_images
+from tasks.human_design import build_design, check_database, check_datasets, codes_path, db_path, load_images
 from tasks.preflight import check_listen, check_sqlite, check_writable, preflight
 from tasks.responses import responses_path
 from tasks.stimuli import ensure_datasets
@@ -43,6 +43,7 @@ def check_inputs(cfg, command: str):
     preflight(cfg, cfg.human.datasets, tracking=False)
     check_writable("human.db", db_path(cfg))
     check_sqlite("human.db", db_path(cfg))
+    check_database(cfg)  # made for this design: before the stimuli are rendered
     if command == "serve":
         check_listen(cfg.human.host, cfg.human.port)
     if command == "export":  # only export writes it (serve never opens it, the analyses read it)

@@ -10,9 +10,12 @@ in DATA_ROOT/human/catch-<digest>.parquet (a few hundred images: seconds, in-pro
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import quote
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -50,6 +53,33 @@ def human_dir(cfg: Config) -> Path:
 
 def db_path(cfg: Config) -> Path:
     return Path(cfg.human.db) if cfg.human.db else human_dir(cfg) / "responses.sqlite"
+
+
+def another_design(path: Path, found: str, digest: str) -> str:
+    return (f"human.db: {path} holds responses to another design (digest {found}, this config gives {digest}: "
+            "other seed, human.datasets, group sizes or stimuli): give the config it was made with, or choose "
+            "another human.db= or data_root=")
+
+
+def check_database(cfg: Config) -> None:
+    """For the flow's command line: an existing human.db is the experiment's, made for this design (read
+    only, from the config alone), so that another design is refused before any stimulus is rendered, not
+    after (the store checks it again when it opens)."""
+    path = db_path(cfg)
+    if not (path.is_file() and path.stat().st_size):
+        return
+    uri = f"file:{quote(str(path.resolve()))}?mode=ro"
+    try:
+        with contextlib.closing(sqlite3.connect(uri, uri=True)) as db:
+            row = db.execute("SELECT value FROM meta WHERE key='design'").fetchone()
+    except sqlite3.DatabaseError:  # no meta table: another program's database
+        row = None
+    if row is None:
+        raise ConfigError(f"human.db: {path} is a SQLite database but not the experiment's (it records no "
+                          "design); give the database serve made (or a new path)")
+    digest, legacy = design_digests(cfg)
+    if row[0] not in (digest, legacy):
+        raise ConfigError(another_design(path, row[0], digest))
 
 
 def codes_path(cfg: Config) -> Path:

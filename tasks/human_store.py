@@ -19,7 +19,7 @@ from pathlib import Path
 
 from conf import ConfigError
 from ipe.seeding import derive_seed
-from tasks.human_design import Design
+from tasks.human_design import Design, another_design
 from tasks.human_protocol import (ClosedError, DuplicateError, ProtocolError, SessionError, exclusion_reason,
                                   pick_group, trial_order, validate_answer, validate_participant_id,
                                   validate_position, validate_rt)
@@ -77,9 +77,7 @@ class ResponseStore:
             elif found[0] == design.legacy_digest and design.legacy_digest:  # the same design, digested as before
                 self.db.execute("UPDATE meta SET value=? WHERE key='design'", (design.digest,))
             elif found[0] != design.digest:
-                raise ConfigError(f"{self.path} holds responses to another design (digest {found[0]}, this config "
-                                  f"gives {design.digest}: other seed, human.datasets, group sizes or stimuli): "
-                                  f"give the config it was made with, or choose another human.db= or data_root=")
+                raise ConfigError(another_design(self.path, found[0], design.digest))
         self.image_secret = self.db.execute("SELECT value FROM meta WHERE key='image_secret'").fetchone()[0]
 
     def close(self):

@@ -7,13 +7,15 @@ that another configuration made (ensure_datasets would refuse them only once the
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
+import sqlite3
 import tempfile
 import urllib.request
 from pathlib import Path
-from urllib.parse import urlparse
+from urllib.parse import quote, urlparse
 
 from conf import Config, ConfigError
 
@@ -50,15 +52,34 @@ def check_writable(key: str, path: Path, folder: bool = False) -> None:
         raise ConfigError(f"{key}: {path} cannot be created: {parent} is not writable ({e.strerror})") from None
 
 
-def check_sqlite(key: str, path: Path) -> None:
+def check_sqlite(key: str, path: Path, what: str = "the response database serve made") -> None:
     """An existing file at `path` is a SQLite database (an empty file is one too): sqlite3 would open
     anything and fail at the first query, after the stimuli are made."""
     path = Path(path)
     if path.is_file() and path.stat().st_size:
         with path.open("rb") as f:
             if f.read(16) != b"SQLite format 3\x00":
-                raise ConfigError(f"{key}: {path} is not a SQLite database; give the response database "
-                                  "serve made (or a new path)")
+                raise ConfigError(f"{key}: {path} is not a SQLite database; give {what} (or a new path)")
+
+
+def sqlite_tables(path: Path) -> set[str]:
+    """The tables of an existing SQLite file, opened read-only (nothing is created or changed)."""
+    with contextlib.closing(sqlite3.connect(f"file:{quote(str(Path(path).resolve()))}?mode=ro", uri=True)) as db:
+        return {name for (name,) in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+
+
+def check_mlflow_sqlite(key: str, path: Path) -> None:
+    """An existing file is an MLflow store (Alembic's version table) or an empty database: MLflow adds its
+    tables to any SQLite file it is given (an audit's run wrote 71 of them into the experiment's
+    responses.sqlite), and a file that is no database failed with a traceback once Ray had started."""
+    path = Path(path)
+    check_sqlite(key, path, "an MLflow SQLite store")
+    if path.is_file() and path.stat().st_size:
+        tables = sqlite_tables(path)
+        if tables and "alembic_version" not in tables:
+            raise ConfigError(f"{key}: {path} is a SQLite database but not an MLflow store (its tables: "
+                              f"{', '.join(sorted(tables)[:5])}{', ...' if len(tables) > 5 else ''}); MLflow would "
+                              "write its own tables into it: give another path")
 
 
 def check_listen(host: str, port: int) -> None:
@@ -146,6 +167,7 @@ def check_tracking(cfg: Config) -> None:
                               "leave tracking.uri empty for a local store under data_root")
     elif u.scheme == "sqlite" and u.path not in ("", "/", "/:memory:"):
         check_writable(key, Path(u.path[1:]))  # sqlite:///rel.db, sqlite:////abs.db
+        check_mlflow_sqlite(key, Path(u.path[1:]))
     elif u.scheme in ("", "file") and not _env_true("MLFLOW_ALLOW_FILE_STORE"):
         # MLflow 3.x keeps its folder store in maintenance mode and raises on it, after Ray has started
         raise ConfigError(f"{key}={uri}: MLflow refuses a folder store unless MLFLOW_ALLOW_FILE_STORE=true; "

@@ -124,6 +124,28 @@ def _laptop_test_folder(root: Path) -> None:
     _file(root / "stimuli" / "test" / "_manifest.json", json.dumps(made))
 
 
+def _other_sqlite(root: Path) -> None:
+    """A SQLite database that is not an MLflow store (the experiment's responses.sqlite, say)."""
+    import sqlite3
+    db = sqlite3.connect(root.parent / "other.sqlite")
+    db.execute("CREATE TABLE sessions (id INTEGER PRIMARY KEY)")
+    db.commit()
+    db.close()
+
+
+def _response_db(design: str):
+    """A response database as serve makes it, bound to the design digest `design`."""
+    def make(root: Path) -> None:
+        import sqlite3
+        root.joinpath("human").mkdir(parents=True)
+        db = sqlite3.connect(root / "human" / "responses.sqlite")
+        db.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        db.execute("INSERT INTO meta VALUES ('design', ?)", (design,))
+        db.commit()
+        db.close()
+    return make
+
+
 def _foreign_responses(root: Path) -> str:
     return str(_file(root.parent / "humans.csv", "scene_id,n_responses,n_fall\nfoo-1,10,3\nfoo-2,10,7\n"))
 
@@ -154,6 +176,18 @@ def _foreign_responses(root: Path) -> str:
     ("grid_sweep", None, ["tracking.uri={afile}.mlruns"], ["tracking.uri=", "MLFLOW_ALLOW_FILE_STORE=true"]),
     ("grid_sweep", None, ["tracking.uri=postgresql+psycopg2://u@127.0.0.1:1/db"],
      ["tracking.uri=postgresql+psycopg2", "driver cannot be loaded", "psycopg2"]),
+    # a response database made for another design (other group sizes): refused before the stimuli are
+    # rendered (the store alone refused it after, 1,800 scenes at the paper's scale)
+    ("human_experiment", _response_db("0123456789abcdef"), ["serve", "human.group_size=5"],
+     ["human.db:", "holds responses to another design (digest 0123456789abcdef"]),
+    ("human_experiment", _other_sqlite, ["export", "human.db={tmp}/other.sqlite"],
+     ["human.db:", "is a SQLite database but not the experiment's"]),
+    # a SQLite store that is not MLflow's: a text file failed with a traceback once Ray was up, and another
+    # program's database got MLflow's tables written into it
+    ("grid_sweep", lambda r: _file(r.parent / "notes.db", "some text"), ["tracking.uri=sqlite:///{tmp}/notes.db"],
+     ["tracking.uri:", "notes.db is not a SQLite database; give an MLflow SQLite store"]),
+    ("grid_sweep", _other_sqlite, ["tracking.uri=sqlite:///{tmp}/other.sqlite"],
+     ["tracking.uri:", "is a SQLite database but not an MLflow store (its tables: sessions)"]),
     # export of a database serve never made (a typo) would write zero counts over the real response file
     ("human_experiment", None, ["export", "human.db={afile}.sqlite"], ["human.db: no response database at",
                                                                          "afile.sqlite", "that serve used"]),
@@ -167,7 +201,7 @@ def test_what_the_config_points_at_is_checked_before_any_work(flow, make, args, 
     if make:
         make(root)
     afile = _file(tmp_path / "afile")
-    args = [a.format(responses=_foreign_responses(root), afile=afile) for a in args]
+    args = [a.format(responses=_foreign_responses(root), afile=afile, tmp=tmp_path) for a in args]
     before = sorted(p for p in tmp_path.rglob("*"))
     command = args[:1] if args[:1] in (["export"], ["serve"], ["srve"]) else []
     err = run_flow(flow, [*command, f"data_root={root}", *args[len(command):]], capsys)
