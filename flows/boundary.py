@@ -1,5 +1,6 @@
 """Experiment 3, boundary cases: stable towers of visual instability 1 to 4, judged by the IPE at the
-paper's chosen setting and by every CNN the data sweep trained (plus unstable towers that look stable).
+paper's chosen setting and by every CNN the data sweep trained; and, as in the paper, the CNNs alone on
+unstable towers that look stable.
 
 Usage:
     python flows/boundary.py                        # laptop profile, ./data

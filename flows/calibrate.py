@@ -24,7 +24,8 @@ phi * force_scale * n_blocks / 4 (physics.force_per_block), n_blocks of the towe
 (x1 for the four-block towers of Table 1, unless the full IPE infers another count).
 
 Writes DATA_ROOT/calibration/force_scale.json and .md (atomically) and logs an MLflow run
-(experiment "calibrate") from this driver only.
+(experiment "calibrate") from this driver only. grid.models, grid.forces and physics.force_scale are
+refused here: calibrate fits the scale, for the one model --model names, beside the literal reading.
 """
 from __future__ import annotations
 
@@ -42,6 +43,11 @@ from tasks.grid import MODEL_NAMES  # noqa: E402
 from tasks.preflight import preflight  # noqa: E402
 from tasks.runtime import init_ray  # noqa: E402
 from tasks.vision import check_vision  # noqa: E402
+
+
+NOT_READ = {"grid.models": "it fits one model, chosen with --model=ipe_perfect (the default) or --model=ipe",
+            "grid.forces": "it always reports the literal reading beside the fitted scale",
+            "physics.force_scale": "it is what calibrate fits (search range --lo, --hi)"}
 
 
 def main(argv: list[str]) -> int:
@@ -70,6 +76,10 @@ def main(argv: list[str]) -> int:
                 raise ConfigError(f"--{key}: expected a whole number of points, got {value!r}")
         else:
             rest.append(a)
+    for a in rest:  # grid_sweep's keys that calibrate does not read: silently ignored, they misled
+        key = a.split("=", 1)[0]
+        if key in NOT_READ:
+            raise ConfigError(f"{key}: calibrate does not read it: {NOT_READ[key]}")
     if not 0 < opts["lo"] < opts["hi"]:
         raise ConfigError(f"--lo, --hi: need 0 < lo < hi, got {opts['lo']}, {opts['hi']}")
     if opts["coarse"] < 3 or opts["refine"] < 0:

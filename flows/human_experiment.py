@@ -89,7 +89,10 @@ def main(argv=None):
         print(f"answers: {db_path(cfg)}")
         print(f"participants: {base}/?workerId=ID")
         print(f"admin:        {base}/admin?token={token}", flush=True)
-        make_server(app, cfg.human.host, cfg.human.port).run()
+        try:
+            make_server(app, cfg.human.host, cfg.human.port).run()
+        except KeyboardInterrupt:  # Ctrl-C: uvicorn has shut down and re-raises it; every answer is committed
+            print(f"stopped; the answers are in {db_path(cfg)}")
     finally:
         rs.close()
 

@@ -127,7 +127,12 @@ def test_bad_options_and_a_grid_other_than_table_1s_stop_before_any_work(tmp_pat
                         (["--model=ipe", "vision.max_blocks=3"], "vision.max_blocks"),
                         (["--refine=nan"], "--refine: expected a finite number"),
                         (["--hi=inf"], "--hi: expected a finite number"),
-                        (["--coarse=3.9"], "--coarse: expected a whole number")):
+                        (["--coarse=3.9"], "--coarse: expected a whole number"),
+                        # grid_sweep's keys it does not read: they were silently ignored
+                        (["grid.models=[ipe]"], "grid.models: calibrate does not read it: it fits one model, "
+                                                "chosen with --model=ipe_perfect"),
+                        (["grid.forces=[calibrated]"], "grid.forces: calibrate does not read it"),
+                        (["physics.force_scale=1"], "physics.force_scale: calibrate does not read it")):
         out = subprocess.run([py, "flows/calibrate.py", f"data_root={tmp_path}", *args], cwd=ROOT,
                              capture_output=True, text=True)
         assert out.returncode == 2 and "error: " in out.stderr and words in out.stderr, (args, out.stderr)

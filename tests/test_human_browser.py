@@ -240,3 +240,24 @@ def test_the_server_refuses_what_it_must(served):
     assert any(r.startswith("catch trials failed: 2 of 4 wrong") for r in reasons)
     assert any(r.startswith("unfinished: 1 of 14") for r in reasons)
 
+
+
+def test_ctrl_c_stops_the_server_without_a_traceback(served):
+    """Ctrl-C (SIGINT) is how a person stops serve: uvicorn shuts down and re-raised it, a traceback."""
+    import signal
+    cfg, _, _ = served
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, str(ROOT / "flows" / "human_experiment.py"), "serve",
+                             f"data_root={cfg.data_root}", *SMALL, f"human.port={port}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    for _ in range(200):  # listening once the page answers
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2)
+            break
+        except OSError:
+            time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    out = proc.communicate(timeout=30)[0]
+    assert proc.returncode == 0 and "Traceback" not in out, out
+    assert f"stopped; the answers are in {db_path(cfg)}" in out
