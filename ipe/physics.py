@@ -31,8 +31,8 @@ import math
 from dataclasses import dataclass, fields
 
 import numpy as np
-import pybullet as pb
 
+from ipe.engine import pb
 from ipe.seeding import rng_for
 from ipe.world import is_stable
 

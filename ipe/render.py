@@ -21,10 +21,10 @@ import zlib
 from collections import OrderedDict
 
 import numpy as np
-import pybullet as pb
 from PIL import Image
 
 from ipe.camera import Camera
+from ipe.engine import pb
 
 # Part of every stimulus dataset's digest; bumped whenever a change can alter a pixel (2: the field painted,
 # with its walls; 3: render.walls=false tiled with the wall regions told apart, 133f139, after 2 was set).

@@ -1,6 +1,7 @@
 """Settings that only a flow can judge (they depend on what it runs, or on the Ray cluster it joined)
 stop that flow with exit 2 and one `error:` line naming the key, before any stage writes anything."""
 import importlib
+import subprocess
 import sys
 from pathlib import Path
 
@@ -78,7 +79,6 @@ def test_the_same_vision_setting_is_fine_where_no_vision_runs(tmp_path, ray_sess
 def test_an_unreachable_ray_address_stops_the_flow_within_seconds(tmp_path):
     """ray.init alone retries an address nobody answers for minutes; the flow says which setting is wrong.
     A subprocess: in this one, Ray is already running and a flow would use it."""
-    import subprocess
     root = tmp_path / "data"
     out = subprocess.run([sys.executable, "flows/grid_sweep.py", f"data_root={root}", "ray.address=127.0.0.1:1"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -91,7 +91,6 @@ def test_an_unreachable_ray_address_stops_the_flow_within_seconds(tmp_path):
 def test_a_malformed_ray_address_in_the_environment_stops_the_flow(tmp_path):
     """RAY_ADDRESS is read after the config: a form ray.init cannot parse was its ValueError traceback."""
     import os
-    import subprocess
     root = tmp_path / "data"
     out = subprocess.run([sys.executable, "flows/grid_sweep.py", f"data_root={root}"], cwd=ROOT,
                          capture_output=True, text=True, timeout=120, env=dict(os.environ, RAY_ADDRESS="bogus"))
@@ -235,7 +234,6 @@ def test_a_misshapen_published_table_stops_the_flow_before_any_work(tmp_path, ra
 def test_calibrate_joins_the_configured_ray_before_making_stimuli(tmp_path):
     """calibrate started a local Ray of its own when the test stimuli were missing, whatever ray.address
     said. A subprocess, as for grid_sweep above."""
-    import subprocess
     root = tmp_path / "data"
     out = subprocess.run([sys.executable, "flows/calibrate.py", f"data_root={root}", "ray.address=127.0.0.1:1"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -299,3 +297,13 @@ def test_serve_stops_naming_the_port_when_another_server_holds_it(tmp_path, caps
     err = run_flow("human_experiment", ["serve", f"data_root={root}", "human.host=not a host!"], capsys)
     assert err.startswith("error: human.host: cannot resolve 'not a host!'")
     assert not root.exists()
+
+
+def test_a_flow_started_afresh_prints_its_error_and_nothing_else(tmp_path):
+    """pybullet's banner (its build time, printed on stderr when imported) came before every `error:` line."""
+    out = subprocess.run([sys.executable, "flows/grid_sweep.py", "vision.steps=0100", f"data_root={tmp_path / 'd'}"],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.splitlines() == [
+        "error: vision.steps: expected an integer, got '0100' (a leading zero or a:b is not a decimal number: "
+        "write it in decimal digits)", "(run with --help for every key, its default and meaning)"], out.stderr
