@@ -41,7 +41,7 @@ class AdaptiveAvgPool(nn.Module):
     floor(i n / out) .. ceil((i + 1) n / out) - 1), the same averages. Why: AdaptiveAvgPool2d's backward on
     a GPU adds into each input pixel with atomics, in no fixed order, and has no deterministic mode, so a
     resumed GPU training would not repeat the uninterrupted one; a matmul's backward does (with
-    torch.use_deterministic_algorithms, as tasks/cnn.py's workers set). No parameters: state dicts are
+    torch.use_deterministic_algorithms, as tasks/cnn_train.py's workers set). No parameters: state dicts are
     unchanged."""
 
     def __init__(self, out: int):

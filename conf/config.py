@@ -178,7 +178,7 @@ def _did_you_mean(cls, name: str, prefix: str) -> str:
     hints = _hints(cls)
     below = [f"{prefix}{f}.{name}" for f in here if dataclasses.is_dataclass(hints[f])
              and name in {g.name for g in dataclasses.fields(hints[f])}]
-    return f" (did you mean {below[0]}?)" if below else ""
+    return f" (did you mean {' or '.join(below)}?)" if below else ""
 
 
 def _merge(base: dict, extra: dict) -> dict:

@@ -1,5 +1,5 @@
 # The paper's full scale (Zhang et al., CogSci 2016), for a Ray cluster with shared storage: this file
-# names the settings that set the scale. The defaults in conf/config.py hold the paper's stated values
+# names the settings that set the scale. The defaults in conf/schema.py hold the paper's stated values
 # (learning rates 0.01 / 0.2 / 0.01, SGD, block world, IPE settings) and choices of ours where it states
 # none: SGD momentum 0.9 and weight decay 5e-4, a linear warmup and gradient clipping (so that AlexNet's
 # 0.2 does not diverge under momentum), left-right mirroring, and here a cosine schedule (README, CNNs).

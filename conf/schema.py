@@ -205,7 +205,8 @@ class HumanConf:
                              min=1)
     responses_per_group: int = _f(80, "valid responses wanted per group (the paper's 80); full groups get no one",
                                   min=1)
-    session_timeout_min: float = _f(60.0, "an unfinished session stops holding its group's place after this, min",
+    session_timeout_min: float = _f(60.0, "an unfinished session stops holding its group's place after this, min "
+                                    "(one with no answer yet after 10 min at most)",
                                     min=0.0, min_exclusive=True)
     host: str = _f("127.0.0.1", "address the experiment server listens on (0.0.0.0: every interface)")
     port: int = _f(8016, "port of the experiment server", min=1, max=65535)

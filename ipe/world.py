@@ -18,6 +18,7 @@ BOUNDARY_RULE = 2
 # steps of at most 0.4 m, so no block's centre overhangs the block below; before, one offset carried it
 # all, and in most towers a block's own centre lay past the edge below: a pile that looks unstable)
 BARELY_UNSTABLE_RULE = 2
+LOOKS_STABLE = 0.4  # m: the most a block's centre lies from the centre of the block below, in a barely unstable tower
 
 
 def sample_tower(rng: np.random.Generator, n_blocks: int, offset_sd: float) -> tuple[np.ndarray, np.ndarray]:
@@ -162,5 +163,3 @@ def sample_barely_unstable_tower(rng, n_blocks: int, max_excess: float = 0.1, si
             return xy[:, 0].copy(), xy[:, 1].copy(), float(axis)
     raise RuntimeError(f"no barely unstable {n_blocks}-block tower in {max_tries} tries")
 
-
-LOOKS_STABLE = 0.4  # m: the most a block's centre lies from the centre of the block below, in a barely unstable tower

@@ -22,7 +22,7 @@ from starlette.responses import HTMLResponse, JSONResponse, Response
 from starlette.routing import Route
 
 from tasks.human_protocol import ClosedError, DuplicateError, ProtocolError, SessionError
-from tasks.human_store import ResponseStore
+from tasks.human_store import START_HOLD_S, ResponseStore
 
 WEB = files("tasks") / "human_web"
 STATIC_TYPES = {"app.js": "text/javascript; charset=utf-8", "style.css": "text/css; charset=utf-8"}
@@ -134,8 +134,9 @@ def make_app(store: ResponseStore, images: dict[str, bytes], wanted: int, admin_
             "<!doctype html><meta charset=utf-8><title>Experiment progress</title>"
             "<link rel=stylesheet href=/static/style.css><main class=admin><h1>Progress</h1>"
             f"<p>{total} of {wanted * len(rows)} valid responses ({len(rows)} groups, {wanted} wanted each).</p>"
-            f"<p>In progress: unfinished, seen in the last {store.timeout_s / 60:g} minutes (they hold a place in "
-            "their group); idle: unfinished and silent longer, which may still finish while their group has room."
+            f"<p>In progress: unfinished, seen in the last {store.timeout_s / 60:g} minutes, or started in the last "
+            f"{min(store.timeout_s, START_HOLD_S) / 60:g} and not answered yet (they hold a place in their group); "
+            "idle: unfinished and silent longer, which may still finish while their group has room."
             "</p><table><tr><th>group</th><th>valid</th><th>excluded</th><th>in progress</th><th>idle</th>"
             "<th></th></tr>"
             f"{body}</table></main>"))

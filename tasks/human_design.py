@@ -10,12 +10,10 @@ in DATA_ROOT/human/catch-<digest>.parquet (a few hundred images: seconds, in-pro
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import quote
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -27,6 +25,7 @@ from ipe.seeding import rng_for
 from ipe.world import visual_instability
 from tasks import store
 from tasks.human_protocol import CATCH_RULE, catch_plan, catch_tower, make_groups
+from tasks.preflight import read_sqlite
 from tasks.stimuli import camera_distribution, dataset_fingerprint, pixels_fingerprint, read_dataset
 
 CATCH_SCHEMA = pa.schema([("scene_id", pa.string()), ("group", pa.int32()), ("n_blocks", pa.int8()),
@@ -68,10 +67,8 @@ def check_database(cfg: Config) -> None:
     path = db_path(cfg)
     if not (path.is_file() and path.stat().st_size):
         return
-    uri = f"file:{quote(str(path.resolve()))}?mode=ro"
     try:
-        with contextlib.closing(sqlite3.connect(uri, uri=True)) as db:
-            row = db.execute("SELECT value FROM meta WHERE key='design'").fetchone()
+        row = (read_sqlite(path, "SELECT value FROM meta WHERE key='design'") or [None])[0]
     except sqlite3.DatabaseError:  # no meta table: another program's database
         row = None
     if row is None:

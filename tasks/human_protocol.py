@@ -40,7 +40,8 @@ class DuplicateError(ProtocolError):
 
 
 class ClosedError(ProtocolError):
-    """A session that may not go on: idle past the timeout while others took its group's places (HTTP 410;
+    """A session that may not go on: idle past the timeout (or, with no answer yet, past the store's
+    START_HOLD_S) while others took its group's places (HTTP 410;
     the page forgets it and goes back to the start, where the id gets another group)."""
 
 

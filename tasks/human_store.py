@@ -140,7 +140,7 @@ class ResponseStore:
             busy[g] = c
         return done, busy
 
-    def _has_room(self, sid: int, g: int, last_seen: float, wanted: int, now: float) -> bool:
+    def _has_room(self, sid: int, g: int, wanted: int, now: float) -> bool:
         """A live session keeps its place; a timed-out one gave it up, and may go on only while its group
         is still short of `wanted` counting the others under way (so no group collects more)."""
         live, args = self._live(now)
@@ -163,7 +163,7 @@ class ResponseStore:
         token = secrets.token_urlsafe(32)
         with self._tx():
             # upper(): ids stored before they were upper-cased (2026-12-15) are the same participant
-            mine = self.db.execute("SELECT id, group_index, last_seen FROM sessions WHERE upper(participant_id)=? "
+            mine = self.db.execute("SELECT id, group_index FROM sessions WHERE upper(participant_id)=? "
                                    "AND finished IS NULL ORDER BY id DESC LIMIT 1", (pid,)).fetchone()
             if mine is not None and self._has_room(*mine, wanted, now):
                 self.db.execute("UPDATE sessions SET token_hash=?, last_seen=? WHERE id=?", (_hash(token), now, mine[0]))
@@ -221,7 +221,7 @@ class ResponseStore:
             sid, g, order, finished, code, n_answered, last_seen = self._session(token)
             if finished is not None:
                 raise DuplicateError("this group is already finished; answers cannot be changed")
-            if wanted is not None and not self._has_room(sid, g, last_seen, wanted, now):
+            if wanted is not None and not self._has_room(sid, g, wanted, now):
                 raise ClosedError(f"this session was idle for more than {self.timeout_s / 60:g} minutes (or "
                                   f"{min(self.timeout_s, START_HOLD_S) / 60:g} before its first answer) and its "
                                   "group's places have since been taken by others: thank you for your time")

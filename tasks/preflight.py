@@ -62,10 +62,17 @@ def check_sqlite(key: str, path: Path, what: str = "the response database serve 
                 raise ConfigError(f"{key}: {path} is not a SQLite database; give {what} (or a new path)")
 
 
+def read_sqlite(path: Path, query: str) -> list[tuple]:
+    """The rows of one SELECT on an existing SQLite file, leaving nothing behind. Not mode=ro: a read-only
+    connection to a database in WAL mode (the experiment's) creates its -wal and -shm files and cannot
+    remove them; a read-write one (mode=rw: the file must exist) removes them when it is the last to close."""
+    with contextlib.closing(sqlite3.connect(f"file:{quote(str(Path(path).resolve()))}?mode=rw", uri=True)) as db:
+        return db.execute(query).fetchall()
+
+
 def sqlite_tables(path: Path) -> set[str]:
-    """The tables of an existing SQLite file, opened read-only (nothing is created or changed)."""
-    with contextlib.closing(sqlite3.connect(f"file:{quote(str(Path(path).resolve()))}?mode=ro", uri=True)) as db:
-        return {name for (name,) in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    """The tables of an existing SQLite file."""
+    return {name for (name,) in read_sqlite(path, "SELECT name FROM sqlite_master WHERE type='table'")}
 
 
 def check_mlflow_sqlite(key: str, path: Path) -> None:

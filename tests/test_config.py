@@ -81,6 +81,7 @@ def test_overrides_dotted_keys_and_lists():
     ("grid.sigmaa=[0]", ["unknown key grid.sigmaa (did you mean grid.sigma?)"]),
     ("gird.sigma=[0]", ["unknown key gird (did you mean grid?)"]),
     ("n_runs=5", ["unknown key n_runs (did you mean physics.n_runs?)"]),
+    ("scenes_per_task=5", ["(did you mean physics.scenes_per_task or vision.scenes_per_task?)"]),
 ])
 def test_bad_values_name_the_key_and_what_is_allowed(arg, words):
     with pytest.raises(ConfigError) as e:

@@ -127,6 +127,7 @@ def _other_sqlite(root: Path) -> None:
     """A SQLite database that is not an MLflow store (the experiment's responses.sqlite, say)."""
     import sqlite3
     db = sqlite3.connect(root.parent / "other.sqlite")
+    db.execute("PRAGMA journal_mode=WAL")  # as the experiment's is: a read-only look left -wal and -shm behind
     db.execute("CREATE TABLE sessions (id INTEGER PRIMARY KEY)")
     db.commit()
     db.close()
@@ -138,6 +139,7 @@ def _response_db(design: str):
         import sqlite3
         root.joinpath("human").mkdir(parents=True)
         db = sqlite3.connect(root / "human" / "responses.sqlite")
+        db.execute("PRAGMA journal_mode=WAL")  # as the store makes it: a read-only look left -wal and -shm
         db.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
         db.execute("INSERT INTO meta VALUES ('design', ?)", (design,))
         db.commit()

@@ -3,6 +3,7 @@ import os
 import platform
 import subprocess
 import sys
+from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -11,6 +12,7 @@ import pytest
 from conf import config_from_argv
 from tasks.vision import posterior_digest, report_unread, run_vision, vision_accuracy, vision_dir
 
+ROOT = Path(__file__).resolve().parents[1]
 ARGS = ["stimuli.n_test=6", "render.image_size=64", "render.view_size=64", "vision.steps=200",
         "vision.burn_in=100", "vision.anneal_steps=50", "vision.thin=10", "vision.scenes_per_task=2"]
 
@@ -75,7 +77,9 @@ def test_each_chunk_records_the_kernels_that_computed_it(tmp_path, ray_session):
     cfg = config_from_argv([f"data_root={tmp_path}", *ARGS, "stimuli.n_test=2", "vision.scenes_per_task=1"])
     run_vision(cfg, "test", progress=False)
     here = blas_kernels()  # the Ray workers run on this machine, with this environment
-    assert here.split(" ", 1)[0].split(":")[1] not in ("", "unknown", "None")  # the family OpenBLAS picked
+    blas, family = here.split(" ", 1)[0].split(":")
+    if blas == "openblas":  # numpy's wheels bring OpenBLAS, which names the kernel family it picked
+        assert family not in ("", "unknown", "None"), here
     assert kernels_tags(cfg, ["test"]) == {"vision_kernels.test": here}
     first, second = sorted(vision_dir(cfg, "test").glob("chunk-*.scenes.parquet"))
     table = pq.read_table(second)
@@ -91,7 +95,7 @@ def test_the_kernels_name_an_openblas_override():
         pytest.skip("Sandybridge is an x86 kernel family")
     env = {**os.environ, "OPENBLAS_CORETYPE": "Sandybridge"}
     out = subprocess.run([sys.executable, "-c", "from tasks.runtime import blas_kernels; print(blas_kernels())"],
-                         env=env, capture_output=True, text=True, check=True).stdout.strip()
+                         env=env, capture_output=True, text=True, check=True, cwd=ROOT).stdout.strip()
     assert out.startswith("openblas:Sandybridge ") and out.endswith(" OPENBLAS_CORETYPE=Sandybridge"), out
 
 
