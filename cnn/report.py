@@ -75,7 +75,7 @@ def table2(summary, networks, not_run, published) -> list[dict]:
 
 def table3(summary, networks, not_run, published) -> list[dict]:
     """Accuracy (%) on 3-, 4- and 5-block test images (trained on 4 blocks only) and their average."""
-    m = {"3": "transfer3_acc_all", "4": "test_acc_all", "5": "transfer5_acc_all"}
+    m = {"3": "transfer3_acc_all", "4": "transfer4_acc_all", "5": "transfer5_acc_all"}
 
     def ours(s, c):
         return sum(s[v] for v in m.values()) / 3 if c == "avg" else s[m[c]]

@@ -7,7 +7,7 @@ stimuli:
   n_test: 1000        # Experiment 1 test set
   n_train: 200000     # training pool for the CNNs
   n_boundary: 100     # per visual-instability group (Experiment 3)
-  n_transfer: 200     # 3- and 5-block sets (Experiment 4)
+  n_transfer: 200     # 3-, 4- and 5-block sets (Experiment 4)
   chunk_size: 1000
 physics:
   n_runs: 20

@@ -18,12 +18,13 @@ PROFILES = ("laptop", "paper")
 DATASET_NAMES = (
     "test", "train",
     "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "boundary_unstable",
-    "transfer3", "transfer5",
+    "transfer3", "transfer4", "transfer5",
 )
 
 # What the paper's participants judged: the test set (Experiments 1, 2), the boundary cases (Figure 6) and
-# the 3- and 5-block sets (Table 3). Not the training pool, nor the barely unstable set (CNNs only).
-HUMAN_DATASETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "transfer3", "transfer5")
+# the 3-, 4- and 5-block sets (Table 3). Not the training pool, nor the barely unstable set (CNNs only).
+HUMAN_DATASETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "transfer3", "transfer4",
+                  "transfer5")
 
 
 class ConfigError(ValueError):
@@ -81,7 +82,7 @@ class StimuliConf:
     n_train: int = _f(200_000, "training pool: 4-block towers, natural stable fraction", min=1, max=10_000_000)
     n_boundary: int = _f(100, "towers per boundary set (stable, visual instability 1..4; and barely unstable)",
                          min=1, max=1_000_000)
-    n_transfer: int = _f(200, "towers per transfer set (3 and 5 blocks), exactly half stable", min=2,
+    n_transfer: int = _f(200, "towers per transfer set (3, 4 and 5 blocks), exactly half stable", min=2,
                          max=1_000_000)
     chunk_size: int = _f(1000, "scenes per Ray task and per Parquet shard", min=1)
 

@@ -7,7 +7,7 @@ Usage:
     python flows/make_stimuli.py --help                           # every key, default and meaning
 
 Datasets: test (Experiment 1), train (CNN pool), boundary_vi1..4 and boundary_unstable (Experiment 3),
-transfer3/5 (Experiment 4). A rerun reuses every finished shard; a killed run resumes where it stopped.
+transfer3/4/5 (Experiment 4). A rerun reuses every finished shard; a killed run resumes where it stopped.
 """
 import sys
 import time

@@ -42,6 +42,9 @@ def experiment_specs(n_test: int, n_train: int, n_boundary: int, n_transfer: int
                       with_views=True) for v in (1, 2, 3, 4)],  # Experiment 3
         DatasetSpec("boundary_unstable", 4, n_boundary, "barely_unstable", restricted_camera=True, with_views=True),
         DatasetSpec("transfer3", 3, n_transfer, "balanced", with_views=True),  # Experiment 4
+        # Table 3's 4-block column is a set of its own: it differs from Table 2's 'all' in every row, in steps
+        # of 0.5 points as 200 images give (the 1,000-image test set's are 0.1)
+        DatasetSpec("transfer4", 4, n_transfer, "balanced", with_views=True),
         DatasetSpec("transfer5", 5, n_transfer, "balanced", with_views=True),
     ]
     return {s.name: s for s in specs}

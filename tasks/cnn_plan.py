@@ -25,7 +25,7 @@ from tasks.stimuli import pixels_fingerprint
 # subset instead of by shard, dropout seeded per worker, the adaptive pool as matmuls, the device used).
 CNN_REVISION = 2
 EVAL_SETS = ("test", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4", "boundary_unstable",
-             "transfer3", "transfer5")
+             "transfer3", "transfer4", "transfer5")
 PRED_SCHEMA = pa.schema([("scene_id", pa.string()), ("dataset", pa.string()), ("model", pa.string()),
                          ("network", pa.string()), ("train_size", pa.int64()), ("subset", pa.int32()),
                          ("stable", pa.bool_()), ("p_fall", pa.float64()), ("pred_fall", pa.bool_())])

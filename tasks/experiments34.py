@@ -1,4 +1,4 @@
-"""Experiments 3 (boundary cases) and 4 (transfer to 3 and 5 blocks): the IPE at the chosen setting, the
+"""Experiments 3 (boundary cases) and 4 (transfer to 3, 4 and 5 blocks): the IPE at the chosen setting, the
 CNNs that flows/data_sweep.py trained on four-block towers, and humans where a response file exists."""
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ BOUNDARY_SETS = ("boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4")
 # The columns 3, 4, 5 of Table 3. The paper generates 200 test images of 3 and of 5 blocks and does not
 # say where its 4-block column comes from (its values differ from Table 2's, so perhaps another set);
 # here it is the Experiment 1 test set, so that column equals Table 2's "all" (the report says so).
-TRANSFER_SETS = ("transfer3", "test", "transfer5")
+TRANSFER_SETS = ("transfer3", "transfer4", "transfer5")
 NETWORK_NAMES = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "AlexNet (P)"}
 
 
@@ -218,9 +218,9 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
         r["avg"] = float(np.mean(vals)) if not any(math.isnan(v) for v in vals) else float("nan")
     pub = published_results()["table3_transfer"]["rows"]
     folder = Path(cfg.data_root) / "reports" / "transfer" / cfg.digest()
-    notes = [f"{cfg.stimuli.n_transfer} towers per 3- and 5-block set; the 4-block column is the Experiment 1 test "
-             f"set ({cfg.stimuli.n_test} towers), so it equals Table 2's 'all'. The paper's 4-block column differs "
-             "from its own Table 2, so it probably used another set. CNNs trained on four-block towers only.",
+    notes = [f"{cfg.stimuli.n_transfer} towers per set of 3, 4 and 5 blocks, each exactly half stable. The 4-block "
+             "set is not the Experiment 1 test set: the paper's 4-block column differs from its Table 2 in every "
+             "row, in steps of 0.5 points as 200 images give. CNNs trained on four-block towers only.",
              *counts, _ipe_note(cfg), "Nothing here was fitted: only the force scale was, on Table 1."]
     notes += _status_notes(rows) + [f"not run: {k}: {v}" for k, v in missing.items()]
     # how well the vision counted and placed the blocks: the IPE row is the full IPE whatever grid.models

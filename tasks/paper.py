@@ -24,10 +24,10 @@ def calibration_text(cfg: Config) -> str:
     text = (f"Only the force scale was fitted, and only to Table 1 (least squares on its 25 accuracy cells): "
             f"physics.force_scale = {cfg.physics.force_scale:g} N per unit of phi (the literal reading is 1; "
             f"{literal}). Tables 2 and 3 were not used in the fit, but the IPE's rows of Table 2 are Table 1's "
-            f"({cfg.grid.chosen_sigma:g}, {cfg.grid.chosen_phi:g}) cell on the same test set, as is its 4-block "
-            f"column of Table 3: where that is one of the cells fitted, their 'all' is in-sample, and only its "
-            f"split into stable and unstable towers is not. The CNN rows, the 3- and 5-block columns, Experiment "
-            f"3 and the correlations with humans are out-of-sample. ")
+            f"({cfg.grid.chosen_sigma:g}, {cfg.grid.chosen_phi:g}) cell on the same test set: where that is one "
+            f"of the cells fitted, their 'all' is in-sample, and only its split into stable and unstable towers "
+            f"is not. The CNN rows, Table 3 (its 4-block column is a set of its own), Experiment 3 and the "
+            f"correlations with humans are out-of-sample. ")
     fit = store.read_json(path) if path.exists() else None
     other = _fit_differs(cfg, fit) if fit else None
     if fit and not other:

@@ -98,7 +98,7 @@ def test_pretrained_alexnet_fine_tunes_from_the_file_on_ray_train(data_root, tmp
     cfg = cfg_for(data_root, *args, f"cnn.pretrained_weights={weights}")
     t = tcnn.Trial("alexnet_pretrained", 100, 0)
     rec = tcnn.fit_trial(cfg, t, gpu=False)
-    assert [h["epoch"] for h in rec["history"]] == [0] and rec["predictions"].num_rows == 200 + 5 * 4 + 2 * 6
+    assert [h["epoch"] for h in rec["history"]] == [0] and rec["predictions"].num_rows == 200 + 5 * 4 + 3 * 6
     w = rec["weights"]
     assert w["classifier.6.weight"].shape == (2, 4096)
     for k in ("features.0.weight", "classifier.1.weight"):
@@ -219,7 +219,7 @@ def test_ray_train_resumes_from_its_checkpoint(data_root):
     rec = tcnn.fit_trial(cfg, t, gpu=False)
     assert [h["epoch"] for h in rec["history"]] == [0, 1, 2]
     assert rec["history"][0] == first["history"][0]  # restored from the checkpoint, not trained (and timed) again
-    assert rec["predictions"].num_rows == 200 + 5 * 4 + 2 * 6  # test, 5 boundary sets, 2 transfer sets
+    assert rec["predictions"].num_rows == 200 + 5 * 4 + 3 * 6  # test, 5 boundary sets, 3 transfer sets
     spec = tcnn.train_spec(cfg, t)
     torch.set_num_threads(1)  # the worker's thread count: same arithmetic, same bits
     plain, _ = fit(spec, TrainStream(make_source(dataset_files(cfg, "train"), subset_indices(1000, 200, cfg.seed, 0)),
@@ -303,7 +303,7 @@ def test_sweep_trains_on_ray_and_tracks_in_mlflow(data_root, tmp_path, monkeypat
     assert "cnn.pretrained_weights" in children["alexnet_pretrained-not-run"].data.tags["reason"]
     preds = pq.read_table(paths["predictions"]).to_pandas()
     assert set(preds.columns) >= {"scene_id", "model", "train_size", "subset", "p_fall", "pred_fall"}
-    assert len(preds) == 200 + 5 * 4 + 2 * 6 and preds["p_fall"].between(0, 1).all()
+    assert len(preds) == 200 + 5 * 4 + 3 * 6 and preds["p_fall"].between(0, 1).all()
     assert (preds["pred_fall"] == (preds["p_fall"] > 0.5)).all()
     test = preds[preds.dataset == "test"]
     assert 100 * ((test.pred_fall != test.stable).mean()) == pytest.approx(lenet.data.metrics["test_acc_all"])

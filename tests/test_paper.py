@@ -1,6 +1,7 @@
 """Experiments 3 and 4 and the whole-paper report, on real Ray, Ray Train, MLflow and Parquet: tiny runs,
 with a human-response file the test writes, and without one."""
 import csv
+import math
 import re
 import sys
 from pathlib import Path
@@ -108,12 +109,12 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
         assert {f"{exp3_or_4}/ipe_predictions.parquet", f"{exp3_or_4}/{table}"} <= arts, arts
     used = [d.dataset.name for d in client.get_run(parent.info.run_id).inputs.dataset_inputs]
     assert sorted(used) == sorted({"test", "train", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4",
-                                   "boundary_unstable", "transfer3", "transfer5"}), used  # each set once
+                                   "boundary_unstable", "transfer3", "transfer4", "transfer5"}), used  # each set once
     # every set the full IPE's vision read names the kernels that computed its posterior
     kernels = {k: v for k, v in parent.data.tags.items() if k.startswith("vision_kernels.")}
     assert kernels == {f"vision_kernels.{s}": blas_kernels() for s in ("test", "boundary_vi1", "boundary_vi2",
                                                                          "boundary_vi3", "boundary_vi4", "transfer3",
-                                                                         "transfer5")}, kernels
+                                                                         "transfer4", "transfer5")}, kernels
     names = [r.data.tags["mlflow.runName"] for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert "boundary: IPE (0.1, 40, x n/4)" in names and "transfer: IPE (0.1, 40, x n/4)" in names, names
 
@@ -123,7 +124,7 @@ def test_human_rows_and_correlations_appear_with_a_response_file(with_humans):
     assert "| Human |" in out["exp4"]["files"]["md"].read_text()
     # the file judges test and transfer3 only: the report says which sets have no human cells
     md = out["files"]["report_md"].read_text()
-    assert "judges no scene of boundary_vi1, boundary_vi2, boundary_vi3, boundary_vi4, transfer5" in md
+    assert "judges no scene of boundary_vi1, boundary_vi2, boundary_vi3, boundary_vi4, transfer4, transfer5" in md
     table1 = out["exp1"]["files"]["table1_md"].read_text()
     assert "Pearson r with humans, IPE response = fraction of blocks moved" in table1
     assert "Pearson r with humans, IPE response = p_fall" in table1
@@ -131,7 +132,8 @@ def test_human_rows_and_correlations_appear_with_a_response_file(with_humans):
     assert f"{n} of the {n} test scenes judged, {10 * n} valid responses in all (10 to 10 a scene)" in table1
     assert "Only part of the test set" not in table1
     human_row = next(r for r in out["exp4"]["rows"] if r["model"] == "Human")
-    assert 0 <= human_row["transfer3"] <= 100 and human_row["test"] == human_row["test"]  # judged, not NaN
+    assert 0 <= human_row["transfer3"] <= 100  # judged
+    assert math.isnan(human_row["transfer4"])  # Table 3's 4-block set is not the test set the file judges
 
 
 def test_a_partly_collected_response_file_says_what_its_correlations_rest_on(tmp_path):

@@ -38,7 +38,7 @@ def test_every_dataset_is_written_and_reads_back(made):
     root, manifests = made
     cfg = small_cfg(root)
     assert set(manifests) == {"test", "train", "boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4",
-                              "boundary_unstable", "transfer3", "transfer5"}
+                              "boundary_unstable", "transfer3", "transfer4", "transfer5"}
     for name, m in manifests.items():
         t = read_dataset(cfg, name)
         assert t.num_rows == m["n_scenes"]
@@ -57,12 +57,15 @@ def test_every_dataset_is_written_and_reads_back(made):
                 assert all(decode_png(r[c]).shape == (32, 32, 3) for c in VIEW_COLUMNS)
     n_blocks = {n: set(read_dataset(cfg, n, ["n_blocks"]).column(0).to_pylist()) for n in manifests}
     assert n_blocks["transfer3"] == {3} and n_blocks["transfer5"] == {5} and n_blocks["test"] == {4}
+    assert n_blocks["transfer4"] == {4}  # Table 3's own 4-block set: other towers than the test set's
+    towers = lambda name: {tuple(x) for x in read_dataset(cfg, name, ["block_x"]).column(0).to_pylist()}  # noqa: E731
+    assert not towers("transfer4") & towers("test")
 
 
 def test_test_sets_are_exactly_balanced_and_boundary_sets_exact(made):
     root, _ = made
     cfg = small_cfg(root)
-    for name in ("test", "transfer3", "transfer5"):
+    for name in ("test", "transfer3", "transfer4", "transfer5"):
         stable = read_dataset(cfg, name, ["stable"]).column(0).to_pylist()
         assert sum(stable) * 2 == len(stable)
     for v in (1, 2, 3, 4):
