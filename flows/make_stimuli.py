@@ -1,4 +1,4 @@
-"""Render every dataset in stimuli.datasets (default: all nine) to Parquet under DATA_ROOT/stimuli/<dataset>/.
+"""Render every dataset in stimuli.datasets (default: all ten) to Parquet under DATA_ROOT/stimuli/<dataset>/.
 
 Usage:
     python flows/make_stimuli.py                                  # laptop profile, ./data

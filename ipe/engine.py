@@ -9,20 +9,24 @@ import sys
 
 
 def _quiet_import():
-    sys.stderr.flush()  # what Python has buffered goes out before the descriptor is redirected
+    if sys.stderr is not None:  # None under pythonw and some service launchers
+        sys.stderr.flush()  # what Python has buffered goes out before the descriptor is redirected
     try:
         saved = os.dup(2)
-    except OSError:  # no stderr at all: nothing to keep clean
-        import pybullet
-        return pybullet
-    null = os.open(os.devnull, os.O_WRONLY)
+    except OSError:  # no descriptor 2 at all: nothing to keep clean
+        saved = None
+    null = None
     try:
-        os.dup2(null, 2)
+        if saved is not None:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 2)
         import pybullet
     finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(null)
+        if saved is not None:
+            os.dup2(saved, 2)
+            os.close(saved)
+        if null is not None:
+            os.close(null)
     return pybullet
 
 

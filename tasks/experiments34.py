@@ -21,8 +21,9 @@ from tasks.tracking import FlowRun
 
 BOUNDARY_SETS = ("boundary_vi1", "boundary_vi2", "boundary_vi3", "boundary_vi4")
 # The columns 3, 4, 5 of Table 3. The paper generates 200 test images of 3 and of 5 blocks and does not
-# say where its 4-block column comes from (its values differ from Table 2's, so perhaps another set);
-# here it is the Experiment 1 test set, so that column equals Table 2's "all" (the report says so).
+# say where its 4-block column comes from; its values differ from Table 2's in every row (humans too) and
+# move in steps of 0.5 points like the other columns', so here it is a 200-image set of its own (the
+# reference file's description reads it as the 4-block test set; the report says why not).
 TRANSFER_SETS = ("transfer3", "transfer4", "transfer5")
 NETWORK_NAMES = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "AlexNet (P)"}
 
@@ -220,7 +221,8 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     folder = Path(cfg.data_root) / "reports" / "transfer" / cfg.digest()
     notes = [f"{cfg.stimuli.n_transfer} towers per set of 3, 4 and 5 blocks, each exactly half stable. The 4-block "
              "set is not the Experiment 1 test set: the paper's 4-block column differs from its Table 2 in every "
-             "row, in steps of 0.5 points as 200 images give. CNNs trained on four-block towers only.",
+             "row, humans' too, in steps of 0.5 points as 200 images give (the published-results file describes "
+             "it as the 4-block test set). CNNs trained on four-block towers only.",
              *counts, _ipe_note(cfg), "Nothing here was fitted: only the force scale was, on Table 1."]
     notes += _status_notes(rows) + [f"not run: {k}: {v}" for k, v in missing.items()]
     # how well the vision counted and placed the blocks: the IPE row is the full IPE whatever grid.models

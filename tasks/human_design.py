@@ -69,8 +69,10 @@ def check_database(cfg: Config) -> None:
         return
     try:
         row = (read_sqlite(path, "SELECT value FROM meta WHERE key='design'") or [None])[0]
-    except sqlite3.DatabaseError:  # no meta table: another program's database
-        row = None
+    except sqlite3.DatabaseError as e:
+        if "no such table" not in str(e):  # locked, unreadable, damaged: not a question of whose database
+            raise ConfigError(f"human.db: cannot read {path} ({e})") from None
+        row = None  # no meta table: another program's database
     if row is None:
         raise ConfigError(f"human.db: {path} is a SQLite database but not the experiment's (it records no "
                           "design); give the database serve made (or a new path)")

@@ -63,7 +63,7 @@ def _unread(cfg: Config) -> dict[str, int]:
     from tasks.experiments34 import BOUNDARY_SETS, TRANSFER_SETS
     from tasks.vision import run_vision  # cached: reads the stored posteriors
     out = {}
-    for name in dict.fromkeys(("test", *BOUNDARY_SETS, *TRANSFER_SETS)):  # Experiment 4 reads test too
+    for name in ("test", *BOUNDARY_SETS, *TRANSFER_SETS):
         per_scene = run_vision(cfg, name, progress=False)[1]
         n = sum(s != "ok" for s in per_scene.column("status").to_pylist())
         if n:

@@ -63,9 +63,10 @@ def check_sqlite(key: str, path: Path, what: str = "the response database serve 
 
 
 def read_sqlite(path: Path, query: str) -> list[tuple]:
-    """The rows of one SELECT on an existing SQLite file, leaving nothing behind. Not mode=ro: a read-only
-    connection to a database in WAL mode (the experiment's) creates its -wal and -shm files and cannot
-    remove them; a read-write one (mode=rw: the file must exist) removes them when it is the last to close."""
+    """The rows of one SELECT on an existing SQLite file (mode=rw: never creates it). Not mode=ro: a
+    read-only connection to a database in WAL mode (the experiment's) creates its -wal and -shm files and
+    cannot remove them; a read-write one removes them when it is the last to close, after checkpointing
+    the WAL into the file as any SQLite connection does (the content stays; the bytes may not)."""
     with contextlib.closing(sqlite3.connect(f"file:{quote(str(Path(path).resolve()))}?mode=rw", uri=True)) as db:
         return db.execute(query).fetchall()
 
@@ -82,7 +83,10 @@ def check_mlflow_sqlite(key: str, path: Path) -> None:
     path = Path(path)
     check_sqlite(key, path, "an MLflow SQLite store")
     if path.is_file() and path.stat().st_size:
-        tables = sqlite_tables(path)
+        try:
+            tables = sqlite_tables(path)
+        except sqlite3.Error as e:  # locked, unreadable, damaged: named, not a traceback
+            raise ConfigError(f"{key}: cannot read {path} ({e})") from None
         if tables and "alembic_version" not in tables:
             raise ConfigError(f"{key}: {path} is a SQLite database but not an MLflow store (its tables: "
                               f"{', '.join(sorted(tables)[:5])}{', ...' if len(tables) > 5 else ''}); MLflow would "

@@ -475,3 +475,21 @@ def test_a_media_type_in_other_case_is_json_too(tmp_path):
     assert status == 200
     status, err = _asgi_post(app, "/api/start", {"participant_id": "FORM"}, b"application/x-www-form-urlencoded")
     assert status == 400 and "send JSON" in err["error"], (status, err)
+
+
+def test_a_locked_database_is_named_as_locked_not_as_someone_elses(tmp_path):
+    """The command line's design check reads human.db: a database another process holds locked is
+    reported as unreadable with SQLite's reason, not as another program's database."""
+    import sqlite3
+    from conf import ConfigError
+    from tasks.human_design import check_database
+    path = tmp_path / "r.sqlite"
+    holder = sqlite3.connect(path, isolation_level=None)
+    holder.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+    holder.execute("BEGIN EXCLUSIVE")  # a rollback-journal database: readers wait, then give up
+    try:
+        with pytest.raises(ConfigError, match=r"human.db: cannot read .*r.sqlite \(database is locked\)"):
+            check_database(config_from_argv([f"data_root={tmp_path}", f"human.db={path}"]))
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
