@@ -124,9 +124,9 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
 
 def _judged(human_path: Path, stable: dict) -> dict:
     """How much of the test set the human-response file covers: the correlations rest on those scenes."""
-    n = [k for sid, k, _ in read_responses(human_path) if sid in stable and k]
-    return {"scenes": len(n), "of": len(stable), "responses": sum(n), "min": min(n, default=0),
-            "max": max(n, default=0)}
+    counts = [n for sid, n, _ in read_responses(human_path) if sid in stable and n]  # valid responses a scene
+    return {"scenes": len(counts), "of": len(stable), "responses": sum(counts), "min": min(counts, default=0),
+            "max": max(counts, default=0)}
 
 
 def _scene_counts(grids: dict) -> str:

@@ -8,7 +8,7 @@
   let session = null;   // {token, images, next, n_trials}
   let shownAt = 0, busy = false;
   let refocus = null;   // the answer button that had the keyboard focus: it gets it back on the next picture
-  let retried = false;  // the answer did not reach the server: its response time includes the wait, so none is sent
+  let retried = false;  // the last answer got no reply: the one given again includes the wait, so no time is sent
 
   function show(id) {
     for (const s of ["intro", "again", "trial", "done"]) $(s).hidden = s !== id;
@@ -22,7 +22,8 @@
     try {
       r = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
                               body: JSON.stringify(body) });
-    } catch (e) { // no answer at all (offline, the server restarting): nothing was recorded
+    } catch (e) { // no reply at all (offline, the server restarting): the answer may or may not be recorded
+      // (given again, a recorded one gets 409 and the page moves on to where the server is)
       throw Object.assign(new Error("The server cannot be reached right now: please check your connection " +
                                     "and answer again."), { status: 0 });
     }
