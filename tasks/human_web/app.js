@@ -101,6 +101,17 @@
     if (!r.token) return again(r.finished);
     begin(r.token, r);
   }
+  async function guarded(button, request) {
+    // the button stays disabled while its request runs, so a second click sends nothing twice
+    button.disabled = true;
+    try {
+      await request();
+    } catch (e) {
+      message(e.message);
+    } finally {
+      button.disabled = false;
+    }
+  }
   function begin(token, state) {
     sessionStorage.setItem("token", token);
     session = Object.assign({ token }, state);
@@ -128,27 +139,11 @@
       $("participant-id").value = id;
       $("participant-id").readOnly = true;
     }
-    $("start-form").addEventListener("submit", async (ev) => {
+    $("start-form").addEventListener("submit", (ev) => {
       ev.preventDefault();
-      $("start").disabled = true;
-      try {
-        await start(false);
-      } catch (e) {
-        message(e.message);
-      } finally {
-        $("start").disabled = false;
-      }
+      guarded($("start"), () => start(false));
     });
-    $("another").addEventListener("click", async () => {
-      $("another").disabled = true;
-      try {
-        await start(true);
-      } catch (e) {
-        message(e.message);
-      } finally {
-        $("another").disabled = false;
-      }
-    });
+    $("another").addEventListener("click", () => guarded($("another"), () => start(true)));
     for (const b of [$("btn-fall"), $("btn-stand")]) b.addEventListener("click", () => answer(b.dataset.answer));
     document.addEventListener("keydown", (ev) => {
       const v = KEYS[ev.key.toLowerCase()];
