@@ -37,6 +37,17 @@ TINY_GRID = ["stimuli.n_test=6", "stimuli.datasets=[test]", "render.image_size=6
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_ports(1)[0]
+
+
+def free_ports(n: int) -> list[int]:
+    """n distinct free ports: every socket is held until all are bound, since ports taken one at a time can
+    repeat (the OS handed the Ray head's dashboard and metrics ports the same number, and the head refused)."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()

@@ -14,7 +14,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from mlflow.tracking import MlflowClient
 
-from helpers import TINY_GRID, free_port
+from helpers import TINY_GRID, free_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,10 +24,10 @@ def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
     # Ray 2.60's heads ask for a token by default; a throwaway local head needs none
     env = dict(os.environ, RAY_AUTH_MODE="disabled", PATH=venv_bin + os.pathsep + os.environ["PATH"])
     env.pop("RAY_ADDRESS", None)
-    dashboard = free_port()
-    ports = {"port": free_port(), "dashboard-port": dashboard, "dashboard-agent-listen-port": free_port(),
-             "dashboard-agent-grpc-port": free_port(), "metrics-export-port": free_port(),
-             "runtime-env-agent-port": free_port(), "ray-client-server-port": free_port()}
+    names = ("port", "dashboard-port", "dashboard-agent-listen-port", "dashboard-agent-grpc-port",
+             "metrics-export-port", "runtime-env-agent-port", "ray-client-server-port")
+    ports = dict(zip(names, free_ports(len(names))))  # distinct: Ray refuses one port for two components
+    dashboard = ports["dashboard-port"]
     # a head of its own (own ports and temp dir; the test session's Ray is untouched), killed with its group;
     # a short temp dir: Ray's socket paths must fit in 107 characters
     temp = tempfile.mkdtemp(prefix="rayh-", dir="/tmp")
