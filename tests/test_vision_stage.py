@@ -91,12 +91,17 @@ def test_each_chunk_records_the_kernels_that_computed_it(tmp_path, ray_session):
 
 def test_the_kernels_name_an_openblas_override():
     """OPENBLAS_CORETYPE makes OpenBLAS use another family's kernels: the record says which, and why."""
-    if platform.machine() not in ("x86_64", "AMD64"):
-        pytest.skip("Sandybridge is an x86 kernel family")
-    env = {**os.environ, "OPENBLAS_CORETYPE": "Sandybridge"}
+    from tasks.runtime import blas_kernels
+    blas, family = blas_kernels().split(" ", 1)[0].split(":")
+    # on x86 a family other than this CPU's own that it can run; elsewhere its own, which still shows the
+    # override recorded and obeyed
+    want = "Sandybridge" if platform.machine() in ("x86_64", "AMD64") else family
+    env = {**os.environ, "OPENBLAS_CORETYPE": want}
     out = subprocess.run([sys.executable, "-c", "from tasks.runtime import blas_kernels; print(blas_kernels())"],
                          env=env, capture_output=True, text=True, check=True, cwd=ROOT).stdout.strip()
-    assert out.startswith("openblas:Sandybridge ") and out.endswith(" OPENBLAS_CORETYPE=Sandybridge"), out
+    assert out.endswith(f" OPENBLAS_CORETYPE={want}"), out
+    if blas == "openblas":  # numpy's wheels: the family it runs is the one asked for
+        assert out.startswith(f"openblas:{want} "), out
 
 
 def test_the_views_do_not_depend_on_what_the_posterior_digest_leaves_out(tmp_path):
