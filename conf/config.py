@@ -91,7 +91,9 @@ def _check_scalar(key: str, value, typ, meta: dict):
     _refuse_non_value(key, value)
     if typ is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+            quoted = " (as text, in quotes: write it without them)" \
+                if isinstance(value, str) and value.strip().lower() in ("true", "false") else ""
+            raise ConfigError(f"{key}: expected true or false, got {value!r}{quoted}")
         return value
     if typ in (int, float) and isinstance(value, str) and _SCIENTIFIC.fullmatch(value.strip()):
         value = float(value)
@@ -115,12 +117,11 @@ def _check_scalar(key: str, value, typ, meta: dict):
     lo, hi = meta.get("min"), meta.get("max")
     lo_op = ">" if meta.get("min_exclusive") else ">="
     hi_op = "<" if meta.get("max_exclusive") else "<="
-    if lo is not None and (value < lo or (meta.get("min_exclusive") and value == lo)):
-        raise ConfigError(f"{key}: must be {lo_op} {lo}" + (f" and {hi_op} {hi}" if hi is not None else "")
-                          + f", got {value!r}")
-    if hi is not None and (value > hi or (meta.get("max_exclusive") and value == hi)):
-        raise ConfigError(f"{key}: must be {hi_op} {hi}" + (f" and {lo_op} {lo}" if lo is not None else "")
-                          + f", got {value!r}")
+    below = lo is not None and (value < lo or (meta.get("min_exclusive") and value == lo))
+    above = hi is not None and (value > hi or (meta.get("max_exclusive") and value == hi))
+    if below or above:  # one wording whichever bound is crossed: the range as the key allows it
+        bounds = [f"{op} {b}" for op, b in ((lo_op, lo), (hi_op, hi)) if b is not None]
+        raise ConfigError(f"{key}: must be {' and '.join(bounds)}, got {value!r}")
     choices = meta.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"{key}: {value!r} is not allowed; choose from {', '.join(map(str, choices))}")
@@ -202,6 +203,10 @@ def parse_overrides(args: list[str]) -> dict:
         key = ALIASES.get(key, key)
         if not key:
             raise ConfigError(f"argument {arg!r}: empty key")
+        if key.startswith("-"):  # --help=1, --seed=3
+            if key in ("-h", "--help"):
+                raise ConfigError(f"argument {arg!r}: {key} takes no value")
+            raise ConfigError(f"argument {arg!r}: keys are written without dashes ({key.lstrip('-')}={raw})")
         try:
             value = _yaml(raw) if raw != "" else ""
         except yaml.YAMLError as e:  # an error for every key but a text one, which takes the text

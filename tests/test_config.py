@@ -75,8 +75,16 @@ def test_overrides_dotted_keys_and_lists():
     ("seed=010", ["seed: expected an integer, got '010'"]),
     ("grid.sigma=[0,1:00]", ["grid.sigma[1]: expected a number, got '1:00'"]),
     # a mistyped size is refused at once: planning the shards of 1e12 scenes took minutes and gigabytes
-    ("stimuli.n_train=1e12", ["stimuli.n_train: must be <= 10000000"]),
-    ("stimuli.n_test=2000000", ["stimuli.n_test: must be <= 1000000"]),
+    ("stimuli.n_train=1e12", ["stimuli.n_train: must be ", "<= 10000000, got"]),
+    ("stimuli.n_test=2000000", ["stimuli.n_test: must be ", "<= 1000000, got"]),
+    # a range reads the same whichever end is crossed
+    ("human.port=0", ["human.port: must be >= 1 and <= 65535, got 0"]),
+    ("human.port=99999", ["human.port: must be >= 1 and <= 65535, got 99999"]),
+    # a quoted true is text; flags are not keys
+    ("physics.early_stop='true'", ["physics.early_stop: expected true or false, got 'true'", "without them"]),
+    ("physics.early_stop=maybe", ["physics.early_stop: expected true or false, got 'maybe'"]),
+    ("--help=1", ["argument '--help=1': --help takes no value"]),
+    ("--seed=3", ["keys are written without dashes (seed=3)"]),
     # close spellings, and a key given without its section
     ("grid.sigmaa=[0]", ["unknown key grid.sigmaa (did you mean grid.sigma?)"]),
     ("gird.sigma=[0]", ["unknown key gird (did you mean grid?)"]),
