@@ -73,8 +73,10 @@ def pretrained_status(cfg: Config) -> str | None:
     try:
         load_pretrained(AlexNet(), read_weights(path))
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same config error
+        # a KeyError's str() is its message in quotes, escaped again
+        detail = e.args[0] if isinstance(e, KeyError) and e.args else e
         raise ConfigError(f"cnn.pretrained_weights: {path} is not a usable AlexNet state dict "
-                          f"({type(e).__name__}: {e})") from None
+                          f"({type(e).__name__}: {detail})") from None
     return None
 
 

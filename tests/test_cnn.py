@@ -74,8 +74,9 @@ def test_alexnet_loads_a_torchvision_state_dict_but_its_head(tmp_path):
     with pytest.raises(ConfigError, match=f"cnn.pretrained_weights: {tmp_path}/x does not exist"):
         tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path}/x"))
     torch.save({"features.0.weight": torch.zeros(1)}, tmp_path / "bad.pth")
-    with pytest.raises(ConfigError, match="cnn.pretrained_weights"):
+    with pytest.raises(ConfigError) as e:
         tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path / 'bad.pth'}"))
+    assert str(e.value).endswith("(KeyError: pretrained weights lack 13 AlexNet keys, first 'features.0.bias')")
     with pytest.raises(ConfigError, match=f"cnn.pretrained_weights: {tmp_path} is not a file"):
         tcnn.pretrained_status(cfg_for(tmp_path, f"cnn.pretrained_weights={tmp_path}"))
     # a corrupt file (a NaN, or integers) is refused before any training, not found as a diverged loss
