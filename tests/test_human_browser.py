@@ -137,6 +137,9 @@ def test_a_participant_completes_a_group_in_chromium_and_is_exported(served):
                 assert "cannot be reached" in page.inner_text("#message")
                 page.unroute("**/api/answer")
                 page.keyboard.press("F" if a == "fall" else "J")
+            elif i == 3:  # a Cyrillic layout: F's key types 'а' and J's 'о'
+                page.evaluate("([k, c]) => document.dispatchEvent(new KeyboardEvent('keydown', {key: k, code: c}))",
+                              ["а", "KeyF"] if a == "fall" else ["о", "KeyJ"])
             elif i % 2:  # both ways of answering: keys and buttons
                 page.keyboard.press("F" if a == "fall" else "J")
             else:

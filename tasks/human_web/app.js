@@ -146,7 +146,9 @@
     $("another").addEventListener("click", () => guarded($("another"), () => start(true)));
     for (const b of [$("btn-fall"), $("btn-stand")]) b.addEventListener("click", () => answer(b.dataset.answer));
     document.addEventListener("keydown", (ev) => {
-      const v = KEYS[ev.key.toLowerCase()];
+      // the letter typed; on a layout without Latin letters (Cyrillic, Greek) the key where F and J are
+      const letter = /^[a-z]$/i.test(ev.key) ? ev.key.toLowerCase() : { KeyF: "f", KeyJ: "j" }[ev.code];
+      const v = KEYS[letter];
       if (v && !ev.repeat && !ev.ctrlKey && !ev.metaKey && !ev.altKey) answer(v);
     });
     await resume();
