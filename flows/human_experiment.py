@@ -13,7 +13,7 @@ acknowledged. The admin page (progress per group) is at /admin?token=..., printe
 participants to /?workerId=ID (or ?PROLIFIC_PID=ID) and they get a completion code at the end.
 `export` writes the human-response CSV (scene_id,n_responses,n_fall; valid participants only) and a
 .summary.json of exclusions, and beside the database each finished participant's completion code and
-whether they count (<db>.codes.csv, to approve submissions by); format in docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
+whether they count (<db name without its extension>.codes.csv, to approve submissions by); format in docs/human_data.md. Stimuli are made first if missing (flows/make_stimuli.py).
 """
 import secrets
 import sys
