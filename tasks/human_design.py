@@ -128,15 +128,19 @@ def catch_file(cfg: Config, design: Design) -> Path:
     return human_dir(cfg) / f"catch-{digest}.parquet"
 
 
+def catch_camera(cfg: Config, g: int, k: int, stable: bool, bx, by, direction: float):
+    """Group g's catch k is drawn from a stimulus camera; an unstable one's sees its overhang side-on."""
+    return sample_camera(rng_for(cfg.seed, "human", "catch", g, k, "camera"), bx, by, camera_distribution(cfg),
+                         cfg.world.block_size, facing_across=None if stable else direction)
+
+
 def render_catches(cfg: Config, design: Design) -> pa.Table:
-    size, cams = cfg.world.block_size, camera_distribution(cfg)
+    size = cfg.world.block_size
     rows = []
     with TowerRenderer(size, cfg.render.shadows, cfg.render.walls) as renderer:
         for cid, g, k, stable in catch_plan(len(design.groups), cfg.human.catch_per_kind):
             bx, by, direction = catch_tower(cfg.seed, g, k, stable, size=size)
-            # The overhang of an unstable catch is seen side-on; stable ones get the stimuli's camera.
-            cam = sample_camera(rng_for(cfg.seed, "human", "catch", g, k, "camera"), bx, by, cams, size,
-                                facing_across=None if stable else direction)
+            cam = catch_camera(cfg, g, k, stable, bx, by, direction)
             rgb = renderer.render(bx, by, cam, cfg.render.image_size)
             rows.append({"scene_id": cid, "group": g, "n_blocks": len(bx), "block_x": bx.tolist(),
                          "block_y": by.tolist(), "stable": stable, "visual_instability": visual_instability(bx, by),

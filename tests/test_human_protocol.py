@@ -1,10 +1,13 @@
 """The behavioural experiment's rules: grouping, catch trials, exclusion, assignment, validation, and the
 answer store on a real SQLite file (including a real crash of a writing process)."""
+import contextlib
 import csv
+import json
 import re
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -61,21 +64,28 @@ def test_catch_towers_are_clearly_stable_or_clearly_unstable():
 
 def test_an_unstable_catch_is_seen_side_on_from_a_stimulus_azimuth():
     """Its overhang is perpendicular to an azimuth of the stimuli's range, so its restricted camera is one
-    the stimuli use: its background is theirs (a third of them had other walls behind them before)."""
-    from ipe.camera import AZIMUTH_RANGE, CameraDistribution, restricted_azimuths, sample_camera
-    from ipe.seeding import rng_for
+    the stimuli use: its background is theirs (a third of them had other walls behind them before). The
+    camera is the one render_catches draws the image from."""
+    from ipe.camera import AZIMUTH_RANGE, restricted_azimuths
     from ipe.world import support_offsets
+    from tasks.human_design import catch_camera
+    cfg = config_from_argv(["data_root=/tmp/unused"])
     lo_r, hi_r = AZIMUTH_RANGE
     for g in range(60):
-        for k in (2, 3):
-            bx, by, direction = catch_tower(2016, g, k, False)
+        for k, stable in ((0, True), (1, True), (2, False), (3, False)):
+            bx, by, direction = catch_tower(cfg.seed, g, k, stable)
+            cam = catch_camera(cfg, g, k, stable, bx, by, direction)
+            if stable:  # the stimuli's camera
+                assert lo_r <= cam.theta <= hi_r
+                continue
             v = support_offsets(bx, by)
             longest = v[np.argmax(np.linalg.norm(v, axis=1))]
             assert np.isclose(np.cos(np.arctan2(longest[1], longest[0]) - direction), 1.0, atol=0.02)  # the overhang's
             lo, hi = restricted_azimuths(direction)
             assert lo_r <= lo < hi <= hi_r, (g, k, direction, lo, hi)
-            cam = sample_camera(rng_for(2016, "t", g, k), bx, by, CameraDistribution(), facing_across=direction)
-            assert lo_r <= cam.theta <= hi_r
+            # side-on: the line of sight within the restricted band, perpendicular to the overhang +-15 deg
+            assert lo <= cam.theta <= hi, (g, k, cam.theta, lo, hi)
+            assert abs(np.cos(cam.theta - direction)) <= np.sin(np.radians(15)) + 1e-9
 
 
 def test_trial_order_is_a_permutation_of_the_group_per_session():
@@ -213,7 +223,9 @@ def test_exclusions_and_export(tmp_path):
     assert all(re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", c["finished_utc"]) for c in codes)
     assert (s["n_sessions"], s["n_valid"], s["n_excluded"]) == (3, 1, 2)
     assert s["excluded_by_kind"] == {"catch trials failed": 1, "unfinished": 1}
-    assert "good" not in str(s) and "bad" not in str(s["excluded"])  # platform ids stay in the database
+    # platform ids (stored upper case) stay in the database and the codes file, out of the summary
+    shown = json.dumps({k: v for k, v in s.items() if k != "responses_file"})  # the path holds the test's name
+    assert not re.search(r"\b(good|bad|quitter)\b", shown, re.IGNORECASE), shown
     rows = read_responses(tmp_path / "out" / "human.csv")
     assert [r[0] for r in rows] == list(d.scene_ids) and summary_path(tmp_path / "out" / "human.csv").exists()
     g = rs.sessions()[0]["group"]
@@ -420,49 +432,58 @@ def test_the_legacy_design_digest_is_the_one_older_databases_hold(args, old):
     assert legacy == old and digest != old
 
 
-def _asgi_post(app, path: str, body: dict, content_type: bytes = b"application/json"):
-    """One POST through the real Starlette app, as uvicorn would deliver it (no server, no client lib)."""
-    import asyncio
-    import json
-    data, msgs, sent = json.dumps(body).encode(), [], []
+@contextlib.contextmanager
+def _serving(app):
+    """The app on the real uvicorn server (make_server, as `serve` runs it), in a thread on a socket bound
+    here; yields post(path, body, content_type) -> (status, JSON body) over real HTTP."""
+    import http.client
+    import socket
+    import threading
 
-    async def receive():
-        if not sent:
-            sent.append(1)
-            return {"type": "http.request", "body": data, "more_body": False}
-        return {"type": "http.disconnect"}
+    from tasks.human_app import make_server
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    server = make_server(app, "127.0.0.1", sock.getsockname()[1])
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.time() + 30
+    while not server.started:
+        assert thread.is_alive() and time.time() < deadline, "the server did not start"
+        time.sleep(0.01)
 
-    async def send(message):
-        msgs.append(message)
-
-    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
-             "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
-             "headers": [(b"content-type", content_type), (b"content-length", str(len(data)).encode())],
-             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
-    asyncio.run(app(scope, receive, send))
-    status = next(m["status"] for m in msgs if m["type"] == "http.response.start")
-    return status, json.loads(b"".join(m.get("body", b"") for m in msgs if m["type"] == "http.response.body"))
+    def post(path: str, body: dict, content_type: str = "application/json"):
+        conn = http.client.HTTPConnection("127.0.0.1", sock.getsockname()[1], timeout=30)
+        try:
+            conn.request("POST", path, json.dumps(body), {"Content-Type": content_type})
+            resp = conn.getresponse()
+            return resp.status, json.loads(resp.read())
+        finally:
+            conn.close()
+    try:
+        yield post
+    finally:
+        server.should_exit = True
+        thread.join(30)
+        sock.close()
 
 
 def test_an_idle_session_whose_place_was_taken_is_told_it_is_closed(tmp_path):
     """HTTP 410, which the page answers by going back to the start (a 409 would make it resume the
     session, which would be refused again at every answer)."""
-    import time
-
     from tasks.human_app import make_app
     d = toy_design(ids=IDS[:10])
     rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7, timeout_s=0.05)
-    app = make_app(rs, {}, 1, "admin-token-xyz")
-    status, a = _asgi_post(app, "/api/start", {"participant_id": "IDLE"})
-    assert status == 200
-    time.sleep(0.1)  # idle past the timeout: its place is free
-    status, b = _asgi_post(app, "/api/start", {"participant_id": "BUSY"})
-    assert status == 200 and b["group"] == a["group"]
-    for pos in range(14):  # BUSY finishes: the group has its one valid response
-        t = _order(rs, b["token"])[pos]
-        assert _asgi_post(app, "/api/answer", {"token": b["token"], "position": pos,
-                                               "answer": correct(d, t) if t in d.catch_stable else "fall"})[0] == 200
-    status, err = _asgi_post(app, "/api/answer", {"token": a["token"], "position": 0, "answer": "fall"})
+    with _serving(make_app(rs, {}, 1, "admin-token-xyz")) as post:
+        status, a = post("/api/start", {"participant_id": "IDLE"})
+        assert status == 200
+        time.sleep(0.1)  # idle past the timeout: its place is free
+        status, b = post("/api/start", {"participant_id": "BUSY"})
+        assert status == 200 and b["group"] == a["group"]
+        for pos in range(14):  # BUSY finishes: the group has its one valid response
+            t = _order(rs, b["token"])[pos]
+            assert post("/api/answer", {"token": b["token"], "position": pos,
+                                        "answer": correct(d, t) if t in d.catch_stable else "fall"})[0] == 200
+        status, err = post("/api/answer", {"token": a["token"], "position": 0, "answer": "fall"})
     assert status == 410 and "places have since been taken" in err["error"]
 
 
@@ -470,10 +491,10 @@ def test_a_media_type_in_other_case_is_json_too(tmp_path):
     """Media types are case-insensitive (RFC 9110): Application/JSON is JSON; a form post is not."""
     from tasks.human_app import make_app
     d = toy_design(ids=IDS[:10])
-    app = make_app(ResponseStore(tmp_path / "r.sqlite", d, seed=7), {}, 1, "admin-token-xyz")
-    status, _ = _asgi_post(app, "/api/start", {"participant_id": "CASE"}, b"Application/JSON; charset=UTF-8")
-    assert status == 200
-    status, err = _asgi_post(app, "/api/start", {"participant_id": "FORM"}, b"application/x-www-form-urlencoded")
+    with _serving(make_app(ResponseStore(tmp_path / "r.sqlite", d, seed=7), {}, 1, "admin-token-xyz")) as post:
+        status, _ = post("/api/start", {"participant_id": "CASE"}, "Application/JSON; charset=UTF-8")
+        assert status == 200
+        status, err = post("/api/start", {"participant_id": "FORM"}, "application/x-www-form-urlencoded")
     assert status == 400 and "send JSON" in err["error"], (status, err)
 
 
