@@ -1,5 +1,9 @@
 """Small pieces several test modules share."""
+import http.client
+import json
 import socket
+import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -27,6 +31,40 @@ def chromium():
             yield browser
         finally:
             browser.close()
+
+@contextmanager
+def serving(app):
+    """The web experiment's app on the real uvicorn server (tasks.human_app.make_server, as `serve` runs
+    it), in a thread, on a socket bound here. Yields post(path, body, content_type) -> (status, JSON body)
+    over real HTTP; post.base is the server's URL."""
+    from tasks.human_app import make_server
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    server = make_server(app, "127.0.0.1", port)
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.time() + 30
+    while not server.started:
+        assert thread.is_alive() and time.time() < deadline, "the server did not start"
+        time.sleep(0.01)
+
+    def post(path: str, body: dict, content_type: str = "application/json"):
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        try:
+            conn.request("POST", path, json.dumps(body), {"Content-Type": content_type})
+            resp = conn.getresponse()
+            return resp.status, json.loads(resp.read())
+        finally:
+            conn.close()
+    post.base = f"http://127.0.0.1:{port}"
+    try:
+        yield post
+    finally:
+        server.should_exit = True
+        thread.join(30)
+        sock.close()
+
 
 # A grid sweep small enough for a test (6 scenes, a 2 x 2 grid, 3 runs, 300 MH steps) that still runs
 # every stage: stimuli, vision, both IPEs under both force readings.

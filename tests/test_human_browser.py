@@ -21,7 +21,7 @@ from tasks.responses import tower_digests
 from tasks.responses import read_responses
 from tasks.human_store import ResponseStore
 from tasks.stimuli import ensure_datasets, read_dataset
-from helpers import chromium, free_port
+from helpers import chromium, free_port, serving
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "flows"))
@@ -264,3 +264,43 @@ def test_ctrl_c_stops_the_server_without_a_traceback(served):
     out = proc.communicate(timeout=30)[0]
     assert proc.returncode == 0 and "Traceback" not in out, out
     assert f"stopped; the answers are in {db_path(cfg)}" in out
+
+
+def test_a_session_whose_place_was_taken_goes_back_to_the_start_in_chromium(tmp_path):
+    """A participant idle past the timeout, whose group another has since completed, is told so at their
+    next answer (HTTP 410) and the page goes back to the start, forgetting the session: resuming it
+    would be refused at every answer."""
+    import numpy as np
+
+    from ipe.render import encode_png
+    from tasks.human_app import make_app
+    from tasks.human_design import Design
+    from tasks.human_protocol import catch_plan, make_groups
+    ids = [f"test-{i:06d}" for i in range(10)]
+    plan = catch_plan(1, 2)
+    design = Design(tuple(ids), tuple(tuple(g) for g in make_groups(ids, 10, 7)),
+                    (tuple(c for c, _, _, _ in plan),), {c: s for c, _, _, s in plan}, "toy")
+    png = encode_png(np.full((8, 8, 3), 128, np.uint8))
+    rs = ResponseStore(tmp_path / "r.sqlite", design, seed=7, timeout_s=1.0)
+    with serving(make_app(rs, {t: png for t in design.trials(0)}, 1, ADMIN)) as post, chromium() as browser:
+        page = browser.new_page()
+        page.goto(post.base + "/?workerId=IDLE")
+        page.click("#start")
+        page.wait_for_selector("body[data-ready='1']", timeout=10_000)
+        page.keyboard.press("F")  # one answer: the session holds its place for the timeout (1 s here)
+        page.wait_for_function("document.getElementById('progress').innerText === 'Picture 2 of 14'",
+                               timeout=10_000)
+        time.sleep(1.5)  # idle past it; another participant takes the place and completes the group
+        status, busy = post("/api/start", {"participant_id": "BUSY"})
+        assert status == 200
+        with rs._lock:
+            order = rs._session(busy["token"])[2]
+        for pos, t in enumerate(order):
+            answer = ("stand" if design.catch_stable[t] else "fall") if t in design.catch_stable else "fall"
+            assert post("/api/answer", {"token": busy["token"], "position": pos, "answer": answer})[0] == 200
+        page.keyboard.press("J")
+        page.wait_for_selector("#intro:not([hidden])", timeout=10_000)
+        assert page.is_hidden("#trial")
+        assert "places have since been taken" in page.inner_text("#message")
+        assert page.evaluate("sessionStorage.getItem('token')") is None
+    rs.close()

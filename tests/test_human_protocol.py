@@ -1,6 +1,5 @@
 """The behavioural experiment's rules: grouping, catch trials, exclusion, assignment, validation, and the
 answer store on a real SQLite file (including a real crash of a writing process)."""
-import contextlib
 import csv
 import json
 import re
@@ -21,6 +20,7 @@ from tasks.human_protocol import (ClosedError, DuplicateError, ProtocolError, Se
                                   trial_order, validate_answer, validate_participant_id, validate_position,
                                   validate_rt)
 from tasks.human_store import ResponseStore
+from helpers import serving
 
 IDS = [f"test-{i:06d}" for i in range(25)]
 
@@ -432,48 +432,13 @@ def test_the_legacy_design_digest_is_the_one_older_databases_hold(args, old):
     assert legacy == old and digest != old
 
 
-@contextlib.contextmanager
-def _serving(app):
-    """The app on the real uvicorn server (make_server, as `serve` runs it), in a thread on a socket bound
-    here; yields post(path, body, content_type) -> (status, JSON body) over real HTTP."""
-    import http.client
-    import socket
-    import threading
-
-    from tasks.human_app import make_server
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    server = make_server(app, "127.0.0.1", sock.getsockname()[1])
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.time() + 30
-    while not server.started:
-        assert thread.is_alive() and time.time() < deadline, "the server did not start"
-        time.sleep(0.01)
-
-    def post(path: str, body: dict, content_type: str = "application/json"):
-        conn = http.client.HTTPConnection("127.0.0.1", sock.getsockname()[1], timeout=30)
-        try:
-            conn.request("POST", path, json.dumps(body), {"Content-Type": content_type})
-            resp = conn.getresponse()
-            return resp.status, json.loads(resp.read())
-        finally:
-            conn.close()
-    try:
-        yield post
-    finally:
-        server.should_exit = True
-        thread.join(30)
-        sock.close()
-
-
 def test_an_idle_session_whose_place_was_taken_is_told_it_is_closed(tmp_path):
     """HTTP 410, which the page answers by going back to the start (a 409 would make it resume the
     session, which would be refused again at every answer)."""
     from tasks.human_app import make_app
     d = toy_design(ids=IDS[:10])
     rs = ResponseStore(tmp_path / "r.sqlite", d, seed=7, timeout_s=0.05)
-    with _serving(make_app(rs, {}, 1, "admin-token-xyz")) as post:
+    with serving(make_app(rs, {}, 1, "admin-token-xyz")) as post:
         status, a = post("/api/start", {"participant_id": "IDLE"})
         assert status == 200
         time.sleep(0.1)  # idle past the timeout: its place is free
@@ -491,7 +456,7 @@ def test_a_media_type_in_other_case_is_json_too(tmp_path):
     """Media types are case-insensitive (RFC 9110): Application/JSON is JSON; a form post is not."""
     from tasks.human_app import make_app
     d = toy_design(ids=IDS[:10])
-    with _serving(make_app(ResponseStore(tmp_path / "r.sqlite", d, seed=7), {}, 1, "admin-token-xyz")) as post:
+    with serving(make_app(ResponseStore(tmp_path / "r.sqlite", d, seed=7), {}, 1, "admin-token-xyz")) as post:
         status, _ = post("/api/start", {"participant_id": "CASE"}, "Application/JSON; charset=UTF-8")
         assert status == 200
         status, err = post("/api/start", {"participant_id": "FORM"}, "application/x-www-form-urlencoded")
