@@ -80,16 +80,30 @@ def read_rows(file: str, rows, columns=("image_png", "stable")) -> dict:
 
 
 def iter_in_order(source: Source, size: int, batch_size: int, with_ids: bool = False):
-    """Batches (x uint8, fall labels[, scene ids]) in scene order: evaluation."""
+    """Batches (x uint8, fall labels[, scene ids]) in scene order: evaluation. A batch may span shards:
+    which images share a batch depends on the scene order alone, not on stimuli.chunk_size (on a CPU a
+    network's output for an image can move in its last bit with the batch around it)."""
     columns = ("image_png", "stable", "scene_id") if with_ids else ("image_png", "stable")
+    held = {c: [] for c in columns}  # rows read but not yet batched: at most a shard and a batch
+
+    def batch(n):
+        x = torch.from_numpy(np.stack([decode(p, size) for p in held["image_png"][:n]]))
+        y = torch.tensor([not s for s in held["stable"][:n]], dtype=torch.long)
+        ids = held["scene_id"][:n] if with_ids else None
+        for c in columns:
+            del held[c][:n]
+        return (x, y, ids) if with_ids else (x, y)
+
     for f, rows in zip(source.files, source.rows):
         if not rows:
             continue
         d = read_rows(f, rows, columns)  # one read per shard (compressed bytes); decoding is per batch
-        for a in range(0, len(rows), batch_size):
-            x = torch.from_numpy(np.stack([decode(p, size) for p in d["image_png"][a:a + batch_size]]))
-            y = torch.tensor([not s for s in d["stable"][a:a + batch_size]], dtype=torch.long)
-            yield (x, y, d["scene_id"][a:a + batch_size]) if with_ids else (x, y)
+        for c in columns:
+            held[c] += d[c]
+        while len(held["image_png"]) >= batch_size:
+            yield batch(batch_size)
+    if held["image_png"]:
+        yield batch(len(held["image_png"]))
 
 
 # Items shuffled together when streaming: an epoch visits windows of this many consecutive items of the

@@ -188,6 +188,29 @@ def test_the_epoch_is_the_same_whatever_the_shards_the_cache_or_the_workers(data
             assert torch.equal(torch.cat([s[b][1] for s in shares]), y) and {s[b][2] for s in shares} == {n}
 
 
+def test_predictions_do_not_depend_on_the_shards(data_root, tmp_path):
+    """Evaluation batches run across shard boundaries, so the same images cut into other Parquet shards
+    (another stimuli.chunk_size, an execution key) give bit-identical p_fall: on a CPU a network's output
+    for an image can move in its last bit with the batch around it."""
+    from cnn.evaluate import predict
+    cfg = cfg_for(data_root)
+    files = dataset_files(cfg, "train")
+    pool = pa.concat_tables([pq.read_table(f) for f in files]).slice(0, 300)
+    layouts = {"one": [(0, 300)], "uneven": [(0, 2), (2, 131), (131, 133), (133, 300)]}
+    torch.manual_seed(0)
+    model = LeNet(32)
+    got = {}
+    for name, cuts in layouts.items():
+        fs = []
+        for k, (a, b) in enumerate(cuts):
+            fs.append(tmp_path / f"{name}-{k}.parquet")
+            pq.write_table(pool.slice(a, b - a), fs[-1])
+        got[name] = predict(model, make_source(fs), 32, batch_size=64)
+    assert got["one"]["scene_id"] == got["uneven"]["scene_id"] == pool.column("scene_id").to_pylist()
+    assert np.array_equal(got["one"]["p_fall"], got["uneven"]["p_fall"])  # bit for bit
+    assert np.array_equal(got["one"]["stable"], pool.column("stable").to_numpy(zero_copy_only=False))
+
+
 def test_resumed_training_equals_an_uninterrupted_one(data_root, tmp_path):
     cfg = cfg_for(data_root)
     spec = TrainSpec("lenet", 32, 0.01, 0.9, 5e-4, 32, 3, 5, 5.0, True, (cfg.seed, "lenet", 200, 0))
