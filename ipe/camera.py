@@ -10,6 +10,8 @@ from functools import cached_property
 
 import numpy as np
 
+from ipe import libm
+
 NEAR, FAR = 0.1, 100.0
 # The IPE's fixed views do not know the scene: they aim at a point 2.5 m up the tower axis with a
 # field of view wide enough for towers of up to six blocks (the vision's largest hypothesis).
@@ -28,14 +30,14 @@ class Camera:
 
     @property
     def eye(self) -> np.ndarray:
-        return np.array([self.r * np.cos(self.theta), self.r * np.sin(self.theta), self.z])
+        return np.array([self.r * libm.cos(self.theta), self.r * libm.sin(self.theta), self.z])
 
     def up(self) -> np.ndarray:
         """World up, rolled about the line of sight by roll_deg (Rodrigues' rotation)."""
         f = _unit(np.asarray(self.target, float) - self.eye)
         up = np.array([0.0, 0.0, 1.0])
         a = np.radians(self.roll_deg)
-        return up * np.cos(a) + _cross(f, up) * np.sin(a) + f * np.dot(f, up) * (1 - np.cos(a))
+        return up * libm.cos(a) + _cross(f, up) * libm.sin(a) + f * np.dot(f, up) * (1 - libm.cos(a))
 
     def view_matrix(self) -> np.ndarray:
         return self._view.copy()
@@ -52,7 +54,7 @@ class Camera:
         return m
 
     def projection_matrix(self, aspect: float = 1.0) -> np.ndarray:
-        f = 1.0 / np.tan(np.radians(self.fov_deg) / 2)
+        f = 1.0 / libm.tan(np.radians(self.fov_deg) / 2)
         m = np.zeros((4, 4))
         m[0, 0], m[1, 1] = f / aspect, f
         m[2, 2] = (FAR + NEAR) / (NEAR - FAR)

@@ -23,6 +23,7 @@ from collections import OrderedDict
 import numpy as np
 from PIL import Image
 
+from ipe import libm
 from ipe.camera import Camera
 from ipe.engine import pb
 
@@ -202,7 +203,7 @@ def _tiled_labels(cam: Camera, width: int, height: int, tile: int) -> np.ndarray
 def _cast(cam: Camera, col, row, width: int, height: int) -> np.ndarray:
     """Labels (see field_labels) of the pixels at integer positions (col, row), broadcast together."""
     eye = cam.eye
-    t = np.tan(np.radians(cam.fov_deg) / 2)
+    t = libm.tan(np.radians(cam.fov_deg) / 2)
     x = ((((col + 0.5) / width) * 2 - 1) * t * (width / height)).astype(np.float32)  # pixel centres in NDC
     y = ((1 - ((row + 0.5) / height) * 2) * t).astype(np.float32)
     rt = cam._view[:3, :3].T  # camera axes in world coordinates (columns)

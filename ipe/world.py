@@ -9,6 +9,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from ipe import libm
+
 PAPER_OFFSET_SD4 = 0.29  # the paper's sd for four blocks
 # Bumped when sample_boundary_tower's rule changes, so that stored boundary sets are not reused across it
 # (2: the critical offset points at a face of the block below; before, at a direction of the stimuli's
@@ -124,7 +126,7 @@ def sample_boundary_tower(rng, n_blocks: int, instability: float, size: float = 
     lengths = d * np.sqrt(rng.uniform(0.0, 0.9, size=n_blocks - 1))  # uniform over a disc inside radius d
     angles = rng.uniform(0.0, 2 * np.pi, size=n_blocks - 1)
     lengths[k], angles[k] = d, angle
-    v = np.stack([lengths * np.cos(angles), lengths * np.sin(angles)], axis=1)
+    v = np.stack([lengths * libm.cos(angles), lengths * libm.sin(angles)], axis=1)
     bx, by = tower_from_support_offsets(v)
     return bx, by, float(angle)
 
@@ -147,13 +149,13 @@ def sample_barely_unstable_tower(rng, n_blocks: int, max_excess: float = 0.1, si
         target = size / 2 + rng.uniform(0.01, max_excess)
         steps = np.zeros((n_blocks - 1, 2))  # block j + 1's centre minus block j's, in the lean's frame
         lengths, angles = 0.15 * size * np.sqrt(rng.uniform(0.0, 1.0, k)), rng.uniform(0.0, 2 * np.pi, k)
-        steps[:k] = np.stack([lengths * np.cos(angles), lengths * np.sin(angles)], axis=1)
+        steps[:k] = np.stack([lengths * libm.cos(angles), lengths * libm.sin(angles)], axis=1)
         along = rng.uniform(0.2, 1.0, m)
         # block i above the critical one sits at the sum of the first i steps: the stack's centre of mass
         # is sum_j (m - j) along_j / m, scaled to the target
         steps[k:, 0] = along * target * m / (np.arange(m, 0, -1) @ along)
         steps[k:, 1] = rng.uniform(-0.1, 0.1, m) * size
-        c, s_ = np.cos(axis), np.sin(axis)
+        c, s_ = libm.cos(axis), libm.sin(axis)
         steps = steps @ np.array([[c, s_], [-s_, c]])
         if np.linalg.norm(steps, axis=1).max() > LOOKS_STABLE * size:
             continue

@@ -81,7 +81,7 @@ class Objective:
 def fit_scale(f: Objective, lo: float, hi: float, coarse: int, refine: int) -> float:
     """Coarse log-spaced grid, then golden section in log scale on the bracket around the best point; returns
     the best scale evaluated in [lo, hi]."""
-    xs = np.exp(np.linspace(math.log(lo), math.log(hi), coarse))
+    xs = [math.exp(v) for v in np.linspace(math.log(lo), math.log(hi), coarse).tolist()]  # libm, as ipe.libm says why
     losses = [f(float(x)) for x in xs]
     i = int(np.argmin(losses))
     a, b = math.log(xs[max(i - 1, 0)]), math.log(xs[min(i + 1, coarse - 1)])

@@ -11,6 +11,7 @@ import re
 
 import numpy as np
 
+from ipe import libm
 from ipe.camera import AZIMUTH_RANGE
 from ipe.seeding import rng_for
 from ipe.world import is_stable, tower_from_support_offsets, visual_instability
@@ -79,7 +80,7 @@ def catch_tower(seed: int, group: int, k: int, stable: bool, n_blocks: int = 4, 
         lengths[level] = rng.uniform(CATCH_UNSTABLE_MIN_OFFSET, 1.0)
         angles[level] = (rng.uniform(*AZIMUTH_RANGE) + rng.choice([-1.0, 1.0]) * np.pi / 2) % (2 * np.pi)
         direction = float(angles[level])
-    v = np.stack([lengths * np.cos(angles), lengths * np.sin(angles)], axis=1)
+    v = np.stack([lengths * libm.cos(angles), lengths * libm.sin(angles)], axis=1)
     bx, by = tower_from_support_offsets(v * size)
     if bool(is_stable(bx, by, size)) != stable:  # by construction; checked because the trial's key depends on it
         raise AssertionError(f"catch tower {group}/{k} is not {'stable' if stable else 'unstable'}")

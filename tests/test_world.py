@@ -158,3 +158,23 @@ def test_the_restricted_camera_is_a_training_camera_that_sees_the_deviation_side
     lo, hi = restricted_azimuths(np.radians(45))  # perpendiculars at 135 and 315 degrees: neither in range
     assert hi - lo == pytest.approx(np.radians(30))
     assert min(abs(np.cos(lo + np.radians(15) - np.radians(45))), 1) < 1e-9
+
+
+def test_geometry_and_cameras_take_their_trigonometry_from_the_c_library():
+    """numpy's SIMD sin/cos/tan differ in the last bit on AVX-512 CPUs (numpy #23523): the code that draws
+    stored towers and cameras uses ipe.libm, which calls the C library element by element. A check of
+    the sources, since this CPU cannot show the difference (its numpy and its C library agree)."""
+    import math
+    import re
+    from pathlib import Path
+
+    from ipe import libm
+    root = Path(__file__).resolve().parents[1]
+    for name in ("ipe/world.py", "ipe/camera.py", "ipe/render.py", "tasks/human_protocol.py", "tasks/calibration.py"):
+        src = (root / name).read_text()
+        assert not re.search(r"\bnp\.(sin|cos|tan|exp)\(", src), f"{name} uses numpy's SIMD trigonometry"
+    x = np.linspace(-7.0, 7.0, 12).reshape(3, 4)
+    for f, g in ((libm.cos, math.cos), (libm.sin, math.sin), (libm.tan, math.tan)):
+        got = f(x)
+        assert got.shape == x.shape and got.tolist() == [[g(v) for v in row] for row in x.tolist()]
+        assert f(0.3) == g(0.3) and isinstance(f(np.float64(0.3)), float)
