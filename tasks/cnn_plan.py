@@ -147,15 +147,16 @@ def trial_digest(cfg: Config, t: Trial, spec: TrainSpec, gpu: bool) -> str:
     return store.recipe_digest(recipe, 12)
 
 
-def trained_predictions(cfg: Config, t: Trial) -> Path | None:
-    """The stored predictions of training `t` under this config: of the device this cluster would train on
-    (the CPU when Ray is not running), else of the other one; None if neither has been trained."""
+def trained_predictions(cfg: Config, t: Trial) -> tuple[Path, str] | None:
+    """The stored predictions of training `t` under this config and the device that trained it ('cpu' or
+    'gpu'): of the device this cluster would train on (the CPU when Ray is not running), else of the
+    other one; None if neither has been trained."""
     spec = train_spec(cfg, t)
     first = use_gpu(cfg) if ray.is_initialized() else False
     for gpu in (first, not first):
         path = trial_paths(cfg, t, trial_digest(cfg, t, spec, gpu))[1]
         if path.exists():
-            return path
+            return path, "gpu" if gpu else "cpu"
     return None
 
 

@@ -29,18 +29,25 @@ NETWORK_NAMES = {"lenet": "LeNet", "alexnet": "AlexNet", "alexnet_pretrained": "
 
 
 def cnn_predictions(cfg: Config) -> tuple[pa.Table | None, dict[str, str]]:
-    """The predictions of every CNN the data sweep trained with this config (None if none has), and
-    why the others are missing."""
+    """The predictions of every CNN the data sweep trained with this config (None if none has), with a
+    `device` column (the device that trained each: a data root can hold both a GPU and a CPU training of
+    one config, and which is read depends on the cluster), and why the others are missing."""
     from tasks.cnn import plan, trained_predictions
     trials, not_run = plan(cfg)
     parts, missing = [], dict(not_run)
     for t in trials:
-        path = trained_predictions(cfg, t)
-        if path is not None:
-            parts.append(pq.read_table(path))
+        found = trained_predictions(cfg, t)
+        if found is not None:
+            table = pq.read_table(found[0])
+            parts.append(table.append_column("device", pa.array([found[1]] * table.num_rows, pa.string())))
         else:
             missing[t.key] = "not trained yet: run flows/data_sweep.py with this config"
     return (pa.concat_tables(parts) if parts else None), missing
+
+
+def cnn_device_tags(table: pa.Table | None) -> dict[str, str]:
+    """The run's `cnn_devices` tag: which devices trained the CNN predictions it read ('cpu', 'gpu' or both)."""
+    return {} if table is None else {"cnn_devices": ", ".join(sorted(set(table.column("device").to_pylist())))}
 
 
 def _cnn_rows(table: pa.Table, sets, label_sizes) -> list[dict]:
@@ -176,6 +183,7 @@ def run_boundary(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     from tasks.vision import kernels_tags
     run.set_tags(kernels_tags(cfg, BOUNDARY_SETS))  # the full IPE's vision ran on every set
     cnn, missing = cnn_predictions(cfg)
+    run.set_tags(cnn_device_tags(cnn))
     unstable_rows = []
     if cnn is not None:
         rows += _cnn_rows(cnn, BOUNDARY_SETS, _sizes_shown)
@@ -212,6 +220,7 @@ def run_transfer(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     from tasks.vision import kernels_tags
     run.set_tags(kernels_tags(cfg, TRANSFER_SETS))
     cnn, missing = cnn_predictions(cfg)
+    run.set_tags(cnn_device_tags(cnn))
     if cnn is not None:
         rows += _cnn_rows(cnn, TRANSFER_SETS, _sizes_shown)
     for r in rows:

@@ -115,6 +115,7 @@ def test_the_report_has_every_section_and_is_self_contained(with_humans):
     assert kernels == {f"vision_kernels.{s}": blas_kernels() for s in ("test", "boundary_vi1", "boundary_vi2",
                                                                          "boundary_vi3", "boundary_vi4", "transfer3",
                                                                          "transfer4", "transfer5")}, kernels
+    assert parent.data.tags["cnn_devices"] == "cpu"  # the device that trained the CNNs Experiments 3 and 4 read
     names = [r.data.tags["mlflow.runName"] for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert "boundary: IPE (0.1, 40, x n/4)" in names and "transfer: IPE (0.1, 40, x n/4)" in names, names
 
