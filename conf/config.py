@@ -110,6 +110,8 @@ def _check_scalar(key: str, value, typ, meta: dict):
         if not math.isfinite(value):
             raise ConfigError(f"{key}: expected a finite number, got {value!r}")
         value = float(value)
+        if meta.get("whole") and not value.is_integer():
+            raise ConfigError(f"{key}: expected a whole number, got {value!r}")
     elif typ is str:
         if not isinstance(value, (str, int, float)) or isinstance(value, bool):
             raise ConfigError(f"{key}: expected a string, got {value!r}")

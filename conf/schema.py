@@ -31,9 +31,11 @@ class ConfigError(ValueError):
     """A bad key or value; the message names the key and what is allowed."""
 
 
-def _f(default, help, *, min=None, max=None, choices=None, min_exclusive=False, max_exclusive=False):
+def _f(default, help, *, min=None, max=None, choices=None, min_exclusive=False, max_exclusive=False, whole=False):
+    """A key: its default, help and checks. whole: every number must be a whole number (kept as the type
+    the key has, so digests of configs stay as they were)."""
     meta = {"help": help, "min": min, "max": max, "choices": choices, "min_exclusive": min_exclusive,
-            "max_exclusive": max_exclusive}
+            "max_exclusive": max_exclusive, "whole": whole}
     if isinstance(default, (list, dict)):
         raise TypeError("use tuples for sequence defaults (frozen config)")
     return field(default=default, metadata=meta)
@@ -154,7 +156,7 @@ class CnnConf:
     networks: tuple = _f(("lenet", "alexnet", "alexnet_pretrained"), "networks the data sweep trains",
                          choices=("lenet", "alexnet", "alexnet_pretrained"))
     sizes: tuple = _f((100, 200, 500, 1000, 2000, 5000, 10000, 20000, 200000),
-                      "training-set sizes (Experiment 2); each <= stimuli.n_train", min=1)
+                      "training-set sizes (Experiment 2); each <= stimuli.n_train", min=1, whole=True)
     subsets: int = _f(5, "independently sampled training sets per size (one when the size is the whole pool)",
                       min=1)
     lenet_size: int = _f(64, "LeNet input side, pixels (stimuli are resized)", min=16, max=1024)

@@ -51,8 +51,6 @@ def sizes(cfg: Config) -> list[int]:
                           "workers or a larger cnn.batch_size")
     out = []
     for i, s in enumerate(cfg.cnn.sizes):
-        if s != int(s):
-            raise ConfigError(f"cnn.sizes[{i}]: a training size must be a whole number, got {s!r}")
         if s > cfg.stimuli.n_train:
             raise ConfigError(f"cnn.sizes[{i}]: {int(s)} is larger than the training pool "
                               f"(stimuli.n_train = {cfg.stimuli.n_train})")

@@ -85,6 +85,8 @@ def test_overrides_dotted_keys_and_lists():
     ("physics.early_stop=maybe", ["physics.early_stop: expected true or false, got 'maybe'"]),
     ("--help=1", ["argument '--help=1': --help takes no value"]),
     ("--seed=3", ["keys are written without dashes (seed=3)"]),
+    # a training size is a whole number, refused by every flow (grid_sweep ran with it: it reads no size)
+    ("cnn.sizes=[100.5]", ["cnn.sizes[0]: expected a whole number, got 100.5"]),
     # close spellings, and a key given without its section
     ("grid.sigmaa=[0]", ["unknown key grid.sigmaa (did you mean grid.sigma?)"]),
     ("gird.sigma=[0]", ["unknown key gird (did you mean grid?)"]),
