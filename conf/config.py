@@ -323,6 +323,8 @@ def help_text(profile: str = "laptop") -> str:
                 lines.append(f"  [{prefix}{f.name}] {f.metadata.get('help', '')}")
                 walk(value, prefix + f.name + ".")
             else:
+                if f.metadata.get("whole"):  # whole numbers, held as floats: shown as typed
+                    value = tuple(int(v) for v in value) if isinstance(value, tuple) else int(value)
                 shown = json.dumps(list(value) if isinstance(value, tuple) else value)
                 extra = f" (one of: {', '.join(map(str, f.metadata['choices']))})" if f.metadata.get("choices") else ""
                 lines.append(f"  {prefix}{f.name} = {shown}\n      {f.metadata.get('help', '')}{extra}")

@@ -108,7 +108,7 @@ def test_tracking_uris_mlflow_takes_are_accepted():
 def test_help_lists_every_key_with_default():
     text = help_text()
     for key in ("stimuli.n_train = 2000", "world.offset_sd4 = 0.29", "physics.force_scale", "vision.steps",
-                "grid.sigma = [0.0, 0.05", "ray.address"):
+                "grid.sigma = [0.0, 0.05", "ray.address", "cnn.sizes = [100, 1000, 2000]"):
         assert key in text
 
 
