@@ -32,6 +32,7 @@ def chromium():
         finally:
             browser.close()
 
+
 @contextmanager
 def serving(app):
     """The web experiment's app on the real uvicorn server (tasks.human_app.make_server, as `serve` runs
