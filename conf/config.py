@@ -2,8 +2,7 @@
 
 A flow is called as `python flows/X.py [profile=laptop] [data_root=DIR] [section.key=value ...]`.
 Every key, its default and its meaning comes from the dataclasses of conf/schema.py (`--help` prints
-them), and
-every value is checked (type, range, allowed choices) before any work starts.
+them), and every value is checked (type, range, allowed choices) before any work starts.
 """
 from __future__ import annotations
 

@@ -5,13 +5,11 @@ conf/config.py reads a YAML profile and `key=value` overrides into them and chec
 """
 from __future__ import annotations
 
-
 import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-
 
 CONF_DIR = Path(__file__).resolve().parent
 PROFILES = ("laptop", "paper")

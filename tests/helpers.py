@@ -67,6 +67,30 @@ def serving(app):
         sock.close()
 
 
+# A toy design of the web experiment: 25 test ids in groups of 10 (a remainder of 5), 2 + 2 catch trials
+IDS = [f"test-{i:06d}" for i in range(25)]
+
+
+def toy_design(ids=IDS, group_size=10, per_kind=2, seed=7):
+    from tasks.human_design import Design
+    from tasks.human_protocol import catch_plan, make_groups
+    groups = make_groups(ids, group_size, seed)
+    plan = catch_plan(len(groups), per_kind)
+    catches = tuple(tuple(c for c, g, _, _ in plan if g == gi) for gi in range(len(groups)))
+    return Design(tuple(ids), tuple(tuple(g) for g in groups), catches, {c: s for c, _, _, s in plan}, "toy")
+
+
+def correct(design, trial):
+    """The right answer to a catch trial."""
+    return "stand" if design.catch_stable[trial] else "fall"
+
+
+def session_order(rs, token):
+    """The trial order of a session of the store `rs`."""
+    with rs._lock:
+        return rs._session(token)[2]
+
+
 # A grid sweep small enough for a test (6 scenes, a 2 x 2 grid, 3 runs, 300 MH steps) that still runs
 # every stage: stimuli, vision, both IPEs under both force readings.
 TINY_GRID = ["stimuli.n_test=6", "stimuli.datasets=[test]", "render.image_size=64", "render.view_size=64",

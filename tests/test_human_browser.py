@@ -21,7 +21,7 @@ from tasks.responses import tower_digests
 from tasks.responses import read_responses
 from tasks.human_store import ResponseStore
 from tasks.stimuli import ensure_datasets, read_dataset
-from helpers import chromium, free_port, serving
+from helpers import IDS, chromium, correct, free_port, serving, session_order, toy_design
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "flows"))
@@ -274,12 +274,7 @@ def test_a_session_whose_place_was_taken_goes_back_to_the_start_in_chromium(tmp_
 
     from ipe.render import encode_png
     from tasks.human_app import make_app
-    from tasks.human_design import Design
-    from tasks.human_protocol import catch_plan, make_groups
-    ids = [f"test-{i:06d}" for i in range(10)]
-    plan = catch_plan(1, 2)
-    design = Design(tuple(ids), tuple(tuple(g) for g in make_groups(ids, 10, 7)),
-                    (tuple(c for c, _, _, _ in plan),), {c: s for c, _, _, s in plan}, "toy")
+    design = toy_design(ids=IDS[:10])  # one group of 14 trials
     png = encode_png(np.full((8, 8, 3), 128, np.uint8))
     rs = ResponseStore(tmp_path / "r.sqlite", design, seed=7, timeout_s=1.0)
     with serving(make_app(rs, {t: png for t in design.trials(0)}, 1, ADMIN)) as post, chromium() as browser:
@@ -293,10 +288,8 @@ def test_a_session_whose_place_was_taken_goes_back_to_the_start_in_chromium(tmp_
         time.sleep(1.5)  # idle past it; another participant takes the place and completes the group
         status, busy = post("/api/start", {"participant_id": "BUSY"})
         assert status == 200
-        with rs._lock:
-            order = rs._session(busy["token"])[2]
-        for pos, t in enumerate(order):
-            answer = ("stand" if design.catch_stable[t] else "fall") if t in design.catch_stable else "fall"
+        for pos, t in enumerate(session_order(rs, busy["token"])):
+            answer = correct(design, t) if t in design.catch_stable else "fall"
             assert post("/api/answer", {"token": busy["token"], "position": pos, "answer": answer})[0] == 200
         page.keyboard.press("J")
         page.wait_for_selector("#intro:not([hidden])", timeout=10_000)

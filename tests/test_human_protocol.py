@@ -20,21 +20,7 @@ from tasks.human_protocol import (ClosedError, DuplicateError, ProtocolError, Se
                                   trial_order, validate_answer, validate_participant_id, validate_position,
                                   validate_rt)
 from tasks.human_store import ResponseStore
-from helpers import serving
-
-IDS = [f"test-{i:06d}" for i in range(25)]
-
-
-def toy_design(ids=IDS, group_size=10, per_kind=2, seed=7) -> Design:
-    groups = make_groups(ids, group_size, seed)
-    plan = catch_plan(len(groups), per_kind)
-    catches = tuple(tuple(c for c, g, _, _ in plan if g == gi) for gi in range(len(groups)))
-    return Design(tuple(ids), tuple(tuple(g) for g in groups), catches, {c: s for c, _, _, s in plan}, "toy")
-
-
-def correct(design, trial):
-    return "stand" if design.catch_stable[trial] else "fall"
-
+from helpers import IDS, correct, serving, session_order, toy_design
 
 # ------------------------------------------------------------------ grouping and catch trials
 
@@ -151,7 +137,7 @@ def test_pick_group_fills_the_least_complete_group_first():
 
 def run_group(rs, design, pid, wanted=3, wrong_catch=False, fall=lambda t: True, another=False):
     token, st = rs.start(pid, wanted, another=another)
-    order = _order(rs, token)
+    order = session_order(rs, token)
     for pos, t in enumerate(order):
         if t in design.catch_stable:
             a = correct(design, t)
@@ -161,11 +147,6 @@ def run_group(rs, design, pid, wanted=3, wrong_catch=False, fall=lambda t: True,
             a = "fall" if fall(t) else "stand"
         r = rs.answer(token, pos, a, 500)
     return token, st["group"], r
-
-
-def _order(rs, token):
-    with rs._lock:
-        return rs._session(token)[2]
 
 
 def test_store_balances_groups_and_refuses_duplicates(tmp_path):
@@ -325,7 +306,7 @@ def test_an_idle_session_may_finish_while_its_group_has_room(tmp_path):
 
 
 def _right_or_fall(rs, d, token, pos):
-    t = _order(rs, token)[pos]
+    t = session_order(rs, token)[pos]
     return correct(d, t) if t in d.catch_stable else "fall"
 
 
@@ -445,7 +426,7 @@ def test_an_idle_session_whose_place_was_taken_is_told_it_is_closed(tmp_path):
         status, b = post("/api/start", {"participant_id": "BUSY"})
         assert status == 200 and b["group"] == a["group"]
         for pos in range(14):  # BUSY finishes: the group has its one valid response
-            t = _order(rs, b["token"])[pos]
+            t = session_order(rs, b["token"])[pos]
             assert post("/api/answer", {"token": b["token"], "position": pos,
                                         "answer": correct(d, t) if t in d.catch_stable else "fall"})[0] == 200
         status, err = post("/api/answer", {"token": a["token"], "position": 0, "answer": "fall"})
