@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from conf import Config
+from cnn.data import batches_per_epoch
+from cnn.train import epochs_for
+from conf import Config, load_config
 from tasks import store
 from tasks.ipe_eval import human_accuracy
 from tasks.tables import published_path, published_results
@@ -111,8 +113,10 @@ def limits(cfg: Config, missing: dict, human_path, cnn_sizes: list[int], unread:
         out.append(f"IPE: {cfg.physics.n_runs} noisy simulations per scene and cell (paper: 20), "
                    f"{cfg.vision.steps:,} MH steps per scene (paper: 5,000).")
     if cfg.cnn.subsets != PAPER_SUBSETS:
-        out.append(f"CNNs: {cfg.cnn.subsets} sampled training set(s) per size (paper profile: 5), "
-                   f"{cfg.cnn.epochs} epochs each.")
+        out.append(f"CNNs: {cfg.cnn.subsets} sampled training set(s) per size (paper profile: 5).")
+    budget = _training_budget(cfg)
+    if budget:
+        out.append(budget)
     for name, n in (unread or {}).items():
         out.append(f"{name}: the Bayesian vision could not read {n} scene(s), left out of the full IPE's rows "
                    f"(named in the flow's output).")
@@ -125,6 +129,22 @@ def limits(cfg: Config, missing: dict, human_path, cnn_sizes: list[int], unread:
         out.append(f"The human-response file judges no scene of {', '.join(unjudged)}, so their human cells are "
                    f"empty (the experiment showed what human.datasets named).")
     return out
+
+
+def _training_budget(cfg: Config) -> str | None:
+    """What a CNN training here gets against the paper profile's (the paper gives no budget; the paper
+    profile's is ours): a short training leaves a small set's network near chance, which is no
+    reading of the paper's rows."""
+    c, p = cfg.cnn, load_config("paper").cnn
+    if (c.epochs, c.min_steps, c.batch_size) == (p.epochs, p.min_steps, p.batch_size):
+        return None
+
+    def steps(k):  # SGD steps of a 1,000-image training (Table 2's small rows)
+        return epochs_for(1000, k.batch_size, k.epochs, k.min_steps) * batches_per_epoch(1000, k.batch_size)
+    return (f"CNN training: at least {c.epochs} epochs and {c.min_steps:,} SGD steps of {c.batch_size} images "
+            f"(paper profile: {p.epochs} epochs, {p.min_steps:,} steps of {p.batch_size}), so a 1,000-image "
+            f"network takes {steps(c):,} steps where the paper profile's takes {steps(p):,}: its accuracy "
+            f"is not a reproduction of the paper's row.")
 
 
 def markdown_to_html(md: str, images: dict[str, bytes], title: str) -> str:

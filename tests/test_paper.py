@@ -206,3 +206,17 @@ def test_a_network_with_one_answer_is_flagged_in_experiments_3_and_4():
     notes = _status_notes(list(out.values()))
     assert len(notes) == 2 and notes[0].startswith("AlexNet (1,000): trained, but 1 of 1") and "no result" in notes[0]
     assert _status_notes([{"model": "IPE", "kind": "ipe"}]) == []
+
+
+def test_the_report_says_when_the_cnns_train_for_less_than_the_paper_profile():
+    """The laptop's LeNet on 1,000 images takes 160 SGD steps and stays near chance (54 to 58% on
+    2026-12-20) where the paper profile's 2,000 steps gave 71.8% over five sets (68.7 to 74.5): the
+    report must say its CNN rows are no reading of the paper's, and say nothing of it for the paper
+    profile's own budget."""
+    from tasks.paper_report import limits
+    laptop = [line for line in limits(config_from_argv([]), {}, None, [100, 1000]) if line.startswith("CNN training")]
+    assert len(laptop) == 1 and "takes 160 steps where the paper profile's takes 2,000" in laptop[0]
+    longer = config_from_argv(["cnn.min_steps=2000", "cnn.epochs=10", "cnn.batch_size=64"])
+    assert not [line for line in limits(longer, {}, None, [100, 1000]) if line.startswith("CNN training")]
+    assert not [line for line in limits(config_from_argv(["profile=paper"]), {}, None, [1000])
+                if line.startswith("CNN training")]
