@@ -283,8 +283,9 @@ def test_a_session_whose_place_was_taken_goes_back_to_the_start_in_chromium(tmp_
         page.click("#start")
         page.wait_for_selector("body[data-ready='1']", timeout=10_000)
         page.keyboard.press("F")  # one answer: the session holds its place for the timeout (1 s here)
-        page.wait_for_function("document.getElementById('progress').innerText === 'Picture 2 of 14'",
-                               timeout=10_000)
+        # A selector, not wait_for_function: the page's CSP forbids eval, which that polls with once its
+        # first try finds the answer not yet shown (the test failed that way under load)
+        page.wait_for_selector("#progress:text-is('Picture 2 of 14')", timeout=10_000)
         time.sleep(1.5)  # idle past it; another participant takes the place and completes the group
         status, busy = post("/api/start", {"participant_id": "BUSY"})
         assert status == 200
