@@ -15,6 +15,7 @@ import secrets
 import sqlite3
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from conf import ConfigError
@@ -110,6 +111,18 @@ class ResponseStore:
                 finally:
                     store._lock.release()
         return Tx()
+
+    @contextmanager
+    def _snapshot(self):
+        """Reads of several statements that see one state of the file: `export` runs in a process of its
+        own beside `serve`, whose answers would otherwise land between the reads of the sessions and of
+        their answers (a session read unfinished, and all its answers)."""
+        with self._lock:
+            self.db.execute("BEGIN")  # deferred: WAL fixes the snapshot at the first read, writers go on
+            try:
+                yield
+            finally:
+                self.db.execute("COMMIT")
 
     def image_key(self, trial_id: str) -> str:
         """An opaque image name: a participant cannot tell a catch trial or a scene id from its URL."""
@@ -246,7 +259,7 @@ class ResponseStore:
         """Per group: valid (finished, catch trials right), excluded (finished, a catch trial wrong),
         in progress (unfinished, seen within the timeout) and idle (unfinished, timed out) sessions."""
         now = time.time() if now is None else now
-        with self._lock:
+        with self._snapshot():
             done, busy = self._loads(now)
             excluded, idle = [0] * len(done), [0] * len(done)
             for g, c in self.db.execute("SELECT group_index, COUNT(*) FROM sessions WHERE exclusion IS NOT NULL "
@@ -260,8 +273,8 @@ class ResponseStore:
                  "wanted": wanted} for g in range(len(done))]
 
     def sessions(self) -> list[dict]:
-        """Every session with its answers by position (for the export)."""
-        with self._lock:
+        """Every session with its answers by position (for the export), as of one moment."""
+        with self._snapshot():
             rows = self.db.execute("SELECT id, participant_id, group_index, trial_order, finished, completion_code "
                                    "FROM sessions ORDER BY id").fetchall()
             return [{"session": sid, "participant_id": pid, "group": g, "order": json.loads(order),

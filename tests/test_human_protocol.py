@@ -214,6 +214,34 @@ def test_exclusions_and_export(tmp_path):
         assert (n, k) == ((1, int(int(sid[-1]) % 2 == 0)) if sid in d.groups[g] else (0, 0))
 
 
+def test_the_export_reads_one_moment_of_a_store_the_server_is_writing(tmp_path):
+    """`export` runs in a process of its own beside `serve`. A session that finished between the export's
+    read of the sessions and its read of their answers was read unfinished with every answer: counted
+    valid in the response file, with no completion code in the operator's codes file. Here the server's
+    own store commits the last answer at that moment (the export's connection traces its statements)."""
+    d = toy_design(ids=IDS[:10])  # one group of 14 trials
+    server = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    token, _ = server.start("late", 80)
+    order = session_order(server, token)
+    for pos, t in enumerate(order[:-1]):
+        server.answer(token, pos, correct(d, t) if t in d.catch_stable else "fall")
+    exporter = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
+    fired = []
+
+    def between(sql):
+        if "FROM answers" in sql and not fired:
+            fired.append(server.answer(token, len(order) - 1, correct(d, order[-1]) if order[-1] in d.catch_stable
+                                       else "fall"))
+    exporter.db.set_trace_callback(between)
+    (s,) = exporter.sessions()
+    assert fired and fired[0]["done"]  # the server committed the session's last answer mid-read
+    assert not s["finished"] and len(s["answers"]) == len(order) - 1  # the moment before it, whole
+    exporter.db.set_trace_callback(None)
+    (s,) = exporter.sessions()
+    assert s["finished"] and len(s["answers"]) == len(order)
+    assert [g["valid"] for g in exporter.progress(80)] == [1]
+
+
 def test_an_export_killed_between_its_writes_leaves_a_file_the_analyses_refuse(tmp_path, monkeypatch):
     """The summary (with the CSV's sha256) is written before the CSV: killed in between, a first export
     leaves no CSV, and a re-export an old CSV that its new summary does not describe."""
