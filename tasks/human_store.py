@@ -122,7 +122,8 @@ class ResponseStore:
             try:
                 yield
             finally:
-                self.db.execute("COMMIT")
+                if self.db.in_transaction:  # an error may have ended it already
+                    self.db.execute("COMMIT")
 
     def image_key(self, trial_id: str) -> str:
         """An opaque image name: a participant cannot tell a catch trial or a scene id from its URL."""
