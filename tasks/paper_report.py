@@ -114,7 +114,7 @@ def limits(cfg: Config, missing: dict, human_path, cnn_sizes: list[int], unread:
                    f"{cfg.vision.steps:,} MH steps per scene (paper: 5,000).")
     if cfg.cnn.subsets != PAPER_SUBSETS:
         out.append(f"CNNs: {cfg.cnn.subsets} sampled training set(s) per size (paper profile: 5).")
-    budget = _training_budget(cfg)
+    budget = _training_recipe(cfg)
     if budget:
         out.append(budget)
     for name, n in (unread or {}).items():
@@ -131,20 +131,33 @@ def limits(cfg: Config, missing: dict, human_path, cnn_sizes: list[int], unread:
     return out
 
 
-def _training_budget(cfg: Config) -> str | None:
-    """What a CNN training here gets against the paper profile's (the paper gives no budget; the paper
-    profile's is ours): a short training leaves a small set's network near chance, which is no
-    reading of the paper's rows."""
+# What a CNN's weights follow besides its data (not the sizes, subsets or execution keys)
+TRAINING_KEYS = ("lenet_size", "alexnet_size", "batch_size", "epochs", "min_steps", "lr_lenet", "lr_alexnet",
+                 "lr_finetune", "momentum", "weight_decay", "lr_schedule", "warmup_steps", "clip_norm", "augment")
+
+
+def _training_recipe(cfg: Config) -> str | None:
+    """How the CNNs here train where that is not the paper profile's recipe (the paper gives none; the
+    paper profile's is ours): the laptop's short trainings leave a small set's network near chance,
+    which is no reading of the paper's rows."""
     c, p = cfg.cnn, load_config("paper").cnn
-    if (c.epochs, c.min_steps, c.batch_size) == (p.epochs, p.min_steps, p.batch_size):
+    differ = [k for k in TRAINING_KEYS if getattr(c, k) != getattr(p, k)]
+    if not differ:
         return None
 
     def steps(k):  # SGD steps of a 1,000-image training (Table 2's small rows)
         return epochs_for(1000, k.batch_size, k.epochs, k.min_steps) * batches_per_epoch(1000, k.batch_size)
-    return (f"CNN training: at least {c.epochs} epochs and {c.min_steps:,} SGD steps of {c.batch_size} images "
-            f"(paper profile: {p.epochs} epochs, {p.min_steps:,} steps of {p.batch_size}), so a 1,000-image "
-            f"network takes {steps(c):,} steps where the paper profile's takes {steps(p):,}: its accuracy "
-            f"is not a reproduction of the paper's row.")
+
+    def shown(v):
+        if isinstance(v, bool):
+            return str(v).lower()
+        return f"{v:,g}" if isinstance(v, (int, float)) else str(v)
+    line = "CNN training: " + ", ".join(f"cnn.{k} {shown(getattr(c, k))} (paper profile: {shown(getattr(p, k))})"
+                                       for k in differ)
+    if (steps(c), c.batch_size) != (steps(p), p.batch_size):
+        line += (f"; a 1,000-image network takes {steps(c):,} SGD steps of {c.batch_size} images (paper profile: "
+                 f"{steps(p):,} of {p.batch_size})")
+    return line + ". The CNN rows are not the paper profile's reproduction of the paper's."
 
 
 def markdown_to_html(md: str, images: dict[str, bytes], title: str) -> str:

@@ -208,15 +208,28 @@ def test_a_network_with_one_answer_is_flagged_in_experiments_3_and_4():
     assert _status_notes([{"model": "IPE", "kind": "ipe"}]) == []
 
 
-def test_the_report_says_when_the_cnns_train_for_less_than_the_paper_profile():
+def test_the_report_says_when_the_cnns_train_otherwise_than_the_paper_profile():
     """The laptop's LeNet on 1,000 images takes 160 SGD steps and stays near chance (54 to 58% on
     2026-12-20) where the paper profile's 2,000 steps gave 71.8% over five sets (68.7 to 74.5): the
-    report must say its CNN rows are no reading of the paper's, and say nothing of it for the paper
-    profile's own budget."""
+    report must say its CNN rows are no reading of the paper's, naming each training key that differs
+    (a longer training or another schedule is no reproduction either), and nothing for the paper
+    profile's own recipe."""
     from tasks.paper_report import limits
-    laptop = [line for line in limits(config_from_argv([]), {}, None, [100, 1000]) if line.startswith("CNN training")]
-    assert len(laptop) == 1 and "takes 160 steps where the paper profile's takes 2,000" in laptop[0]
-    longer = config_from_argv(["cnn.min_steps=2000", "cnn.epochs=10", "cnn.batch_size=64"])
-    assert not [line for line in limits(longer, {}, None, [100, 1000]) if line.startswith("CNN training")]
-    assert not [line for line in limits(config_from_argv(["profile=paper"]), {}, None, [1000])
-                if line.startswith("CNN training")]
+
+    def line(argv, sizes=(100, 1000)):
+        found = [x for x in limits(config_from_argv(argv), {}, None, list(sizes)) if x.startswith("CNN training")]
+        assert len(found) <= 1
+        return found[0] if found else None
+    laptop = line([])
+    assert "takes 160 SGD steps of 32 images (paper profile: 2,000 of 64)" in laptop
+    assert "cnn.epochs 5 (paper profile: 10)" in laptop and "cnn.lr_schedule constant (paper profile: cosine)" in laptop
+    # the paper profile's steps with the laptop's schedule: named, without a steps clause
+    same_steps = line(["cnn.min_steps=2000", "cnn.epochs=10", "cnn.batch_size=64"])
+    assert "cnn.warmup_steps 50 (paper profile: 500)" in same_steps and "SGD steps" not in same_steps
+    longer = line(["profile=paper", "cnn.min_steps=4000"], [1000])
+    assert longer.startswith("CNN training: cnn.min_steps 4,000 (paper profile: 2,000); a 1,000-image network "
+                             "takes 4,000 SGD steps")
+    assert line(["profile=paper", "cnn.momentum=0"], [1000]).startswith("CNN training: cnn.momentum 0 (paper "
+                                                                          "profile: 0.9). The CNN rows")
+    assert line(["profile=paper"], [1000]) is None
+    assert line(["profile=paper", "cnn.num_workers=2", "cnn.checkpoint_steps=100"], [1000]) is None  # execution
