@@ -11,10 +11,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from cnn.data import batches_per_epoch
-from cnn.train import epochs_for
 from conf import Config, load_config
 from tasks import store
+from tasks.cnn_plan import Trial, train_spec
 from tasks.ipe_eval import human_accuracy
 from tasks.tables import published_path, published_results
 from tasks.tracking import code_version
@@ -140,13 +139,14 @@ def _training_recipe(cfg: Config) -> str | None:
     """How the CNNs here train where that is not the paper profile's recipe (the paper gives none; the
     paper profile's is ours): the laptop's short trainings leave a small set's network near chance,
     which is no reading of the paper's rows."""
-    c, p = cfg.cnn, load_config("paper").cnn
+    paper = load_config("paper")
+    c, p = cfg.cnn, paper.cnn
     differ = [k for k in TRAINING_KEYS if getattr(c, k) != getattr(p, k)]
     if not differ:
         return None
 
-    def steps(k):  # SGD steps of a 1,000-image training (Table 2's small rows)
-        return epochs_for(1000, k.batch_size, k.epochs, k.min_steps) * batches_per_epoch(1000, k.batch_size)
+    def steps(conf):  # SGD steps of a 1,000-image training (Table 2's small rows)
+        return train_spec(conf, Trial("lenet", 1000, 0)).total_steps
 
     def shown(v):
         if isinstance(v, bool):
@@ -154,9 +154,9 @@ def _training_recipe(cfg: Config) -> str | None:
         return f"{v:,g}" if isinstance(v, (int, float)) else str(v)
     line = "CNN training: " + ", ".join(f"cnn.{k} {shown(getattr(c, k))} (paper profile: {shown(getattr(p, k))})"
                                        for k in differ)
-    if (steps(c), c.batch_size) != (steps(p), p.batch_size):
-        line += (f"; a 1,000-image network takes {steps(c):,} SGD steps of {c.batch_size} images (paper profile: "
-                 f"{steps(p):,} of {p.batch_size})")
+    if (steps(cfg), c.batch_size) != (steps(paper), p.batch_size):
+        line += (f"; a 1,000-image network takes {steps(cfg):,} SGD steps of {c.batch_size} images (paper profile: "
+                 f"{steps(paper):,} of {p.batch_size})")
     return line + ". The CNN rows are not the paper profile's reproduction of the paper's."
 
 

@@ -85,6 +85,11 @@ def correct(design, trial):
     return "stand" if design.catch_stable[trial] else "fall"
 
 
+def passing_answer(design, trial):
+    """A participant who counts: every catch trial right, and 'fall' for every test image."""
+    return correct(design, trial) if trial in design.catch_stable else "fall"
+
+
 def session_order(rs, token):
     """The trial order of a session of the store `rs`."""
     with rs._lock:

@@ -21,7 +21,7 @@ from tasks.responses import tower_digests
 from tasks.responses import read_responses
 from tasks.human_store import ResponseStore
 from tasks.stimuli import ensure_datasets, read_dataset
-from helpers import IDS, chromium, correct, free_port, serving, session_order, toy_design
+from helpers import IDS, chromium, free_port, passing_answer, serving, session_order, toy_design
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "flows"))
@@ -290,7 +290,7 @@ def test_a_session_whose_place_was_taken_goes_back_to_the_start_in_chromium(tmp_
         status, busy = post("/api/start", {"participant_id": "BUSY"})
         assert status == 200
         for pos, t in enumerate(session_order(rs, busy["token"])):
-            answer = correct(design, t) if t in design.catch_stable else "fall"
+            answer = passing_answer(design, t)
             assert post("/api/answer", {"token": busy["token"], "position": pos, "answer": answer})[0] == 200
         page.keyboard.press("J")
         page.wait_for_selector("#intro:not([hidden])", timeout=10_000)

@@ -20,7 +20,7 @@ from tasks.human_protocol import (ClosedError, DuplicateError, ProtocolError, Se
                                   trial_order, validate_answer, validate_participant_id, validate_position,
                                   validate_rt)
 from tasks.human_store import ResponseStore
-from helpers import IDS, correct, serving, session_order, toy_design
+from helpers import IDS, correct, passing_answer, serving, session_order, toy_design
 
 # ------------------------------------------------------------------ grouping and catch trials
 
@@ -111,7 +111,7 @@ def test_answers_positions_and_times_are_validated():
 def test_exclusion_needs_every_catch_trial_right_and_a_finished_group():
     d = toy_design()
     order = d.trials(0)
-    good = {i: (correct(d, t) if t in d.catch_stable else "fall") for i, t in enumerate(order)}
+    good = {i: passing_answer(d, t) for i, t in enumerate(order)}
     assert exclusion_reason(order, good, d.catch_stable) is None
     one_wrong = dict(good)
     pos = order.index(d.catches[0][0])  # a stable catch answered "fall"
@@ -224,14 +224,13 @@ def test_the_export_reads_one_moment_of_a_store_the_server_is_writing(tmp_path):
     token, _ = server.start("late", 80)
     order = session_order(server, token)
     for pos, t in enumerate(order[:-1]):
-        server.answer(token, pos, correct(d, t) if t in d.catch_stable else "fall")
+        server.answer(token, pos, passing_answer(d, t))
     exporter = ResponseStore(tmp_path / "r.sqlite", d, seed=7)
     fired = []
 
     def between(sql):
         if "FROM answers" in sql and not fired:
-            fired.append(server.answer(token, len(order) - 1, correct(d, order[-1]) if order[-1] in d.catch_stable
-                                       else "fall"))
+            fired.append(server.answer(token, len(order) - 1, passing_answer(d, order[-1])))
     exporter.db.set_trace_callback(between)
     (s,) = exporter.sessions()
     assert fired and fired[0]["done"]  # the server committed the session's last answer mid-read
@@ -335,7 +334,7 @@ def test_an_idle_session_may_finish_while_its_group_has_room(tmp_path):
 
 def _right_or_fall(rs, d, token, pos):
     t = session_order(rs, token)[pos]
-    return correct(d, t) if t in d.catch_stable else "fall"
+    return passing_answer(d, t)
 
 
 def test_ids_stored_before_they_were_upper_cased_are_the_same_participant(tmp_path):
@@ -456,7 +455,7 @@ def test_an_idle_session_whose_place_was_taken_is_told_it_is_closed(tmp_path):
         for pos in range(14):  # BUSY finishes: the group has its one valid response
             t = session_order(rs, b["token"])[pos]
             assert post("/api/answer", {"token": b["token"], "position": pos,
-                                        "answer": correct(d, t) if t in d.catch_stable else "fall"})[0] == 200
+                                        "answer": passing_answer(d, t)})[0] == 200
         status, err = post("/api/answer", {"token": a["token"], "position": 0, "answer": "fall"})
     assert status == 410 and "places have since been taken" in err["error"]
 
