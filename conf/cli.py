@@ -21,6 +21,22 @@ def parse_cli(argv: list[str] | None, doc: str, check: Callable[[Config], None] 
         _exit(e)
 
 
+def answer_early(name: str, doc: str) -> None:
+    """In a flow run as a script (name is "__main__"), before it imports its tasks: answer --help, or a
+    command line that is no config, now. Ray, MLflow and torch take seconds to import (the CNN flows
+    about 8 s), which --help and a mistyped key should not wait for. main() reads the same line again
+    (a pure function of it, milliseconds), with the flow's own checks. Imported as a module (tests), a
+    flow skips this and main(argv) does it all."""
+    if name != "__main__":
+        return
+    argv = sys.argv[1:]
+    help_if_asked(argv, doc)
+    try:
+        config_from_argv(argv)
+    except ConfigError as e:
+        _exit(e)
+
+
 def help_if_asked(argv: list[str], doc: str) -> None:
     """With -h, --help or help among the arguments: print the flow's usage and every key with the
     default of the profile given (profile=...), and exit 0."""

@@ -13,8 +13,12 @@ ipe_predictions.parquet).
 """
 import sys
 
-from tasks.experiments34 import BOUNDARY_SETS, run_boundary
-from tasks.flowrun import report_flow
+from conf.cli import answer_early
+
+answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load torch and Ray
+
+from tasks.experiments34 import BOUNDARY_SETS, run_boundary  # noqa: E402
+from tasks.flowrun import report_flow  # noqa: E402
 
 
 def main(argv=None):

@@ -38,6 +38,10 @@ sys.path.insert(0, str(ROOT))
 
 from conf import ConfigError, config_from_argv  # noqa: E402
 from conf.cli import checked, help_if_asked  # noqa: E402
+
+if __name__ == "__main__":  # --help: answered before the imports below load Ray and pybullet
+    help_if_asked(sys.argv[1:], __doc__)
+
 from tasks.calibration import calibrate, markdown, table1  # noqa: E402
 from tasks.grid import MODEL_NAMES  # noqa: E402
 from tasks.preflight import preflight  # noqa: E402

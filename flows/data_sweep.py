@@ -33,13 +33,16 @@ import sys
 import time
 
 from conf import ConfigError
-from conf.cli import checked, parse_cli
-from tasks import cnn
-from tasks.preflight import preflight
-from tasks.runtime import init_ray
-from tasks.stimuli import ensure_datasets
-from tasks.tables import published_results
-from tasks.tracking import flow_run, ui_command
+from conf.cli import answer_early, checked, parse_cli
+
+answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load torch and Ray
+
+from tasks import cnn  # noqa: E402
+from tasks.preflight import preflight  # noqa: E402
+from tasks.runtime import init_ray  # noqa: E402
+from tasks.stimuli import ensure_datasets  # noqa: E402
+from tasks.tables import published_results  # noqa: E402
+from tasks.tracking import flow_run, ui_command  # noqa: E402
 
 
 def check_inputs(cfg):

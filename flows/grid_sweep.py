@@ -16,11 +16,14 @@ added sigma computes only its cells, and a killed run picks up where it stopped.
 import sys
 import time
 
-from conf.cli import checked, parse_cli
-from tasks.experiment1 import check_forces, run_experiment1
-from tasks.flowrun import check_ipe_inputs
-from tasks.runtime import init_ray
-from tasks.tracking import flow_run, ui_command
+from conf.cli import answer_early, checked, parse_cli
+
+answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load Ray
+
+from tasks.experiment1 import check_forces, run_experiment1  # noqa: E402
+from tasks.flowrun import check_ipe_inputs  # noqa: E402
+from tasks.runtime import init_ray  # noqa: E402
+from tasks.tracking import flow_run, ui_command  # noqa: E402
 
 # what results_digest covers: 2, the tables, the vision's accuracy and every prediction (1: the tables)
 RESULTS_DIGEST_KIND = "2"

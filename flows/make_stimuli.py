@@ -12,10 +12,13 @@ transfer3/4/5 (Experiment 4). A rerun reuses every finished shard; a killed run 
 import sys
 import time
 
-from conf.cli import checked, parse_cli
-from tasks.preflight import preflight
-from tasks.runtime import init_ray
-from tasks.stimuli import dataset_dir, ensure_datasets
+from conf.cli import answer_early, checked, parse_cli
+
+answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load Ray
+
+from tasks.preflight import preflight  # noqa: E402
+from tasks.runtime import init_ray  # noqa: E402
+from tasks.stimuli import dataset_dir, ensure_datasets  # noqa: E402
 
 
 def main(argv=None):

@@ -13,15 +13,18 @@ embedded), also artifacts of the MLflow parent run (experiment 'paper').
 import sys
 import time
 
-from conf.cli import checked, parse_cli
-from tasks import cnn
-from tasks.paper import check_report, run_paper
-from tasks.experiment1 import check_forces
-from tasks.experiments34 import BOUNDARY_SETS, TRANSFER_SETS
-from tasks.flowrun import check_ipe_inputs
-from tasks.runtime import init_ray
-from tasks.tracking import flow_run, ui_command
-from tasks.vision import check_vision
+from conf.cli import answer_early, checked, parse_cli
+
+answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load torch and Ray
+
+from tasks import cnn  # noqa: E402
+from tasks.paper import check_report, run_paper  # noqa: E402
+from tasks.experiment1 import check_forces  # noqa: E402
+from tasks.experiments34 import BOUNDARY_SETS, TRANSFER_SETS  # noqa: E402
+from tasks.flowrun import check_ipe_inputs  # noqa: E402
+from tasks.runtime import init_ray  # noqa: E402
+from tasks.tracking import flow_run, ui_command  # noqa: E402
+from tasks.vision import check_vision  # noqa: E402
 
 
 def check_inputs(cfg):

@@ -13,9 +13,6 @@ import threading
 import time
 from pathlib import Path
 
-from mlflow.entities import Dataset, DatasetInput, InputTag, Metric, Param, RunTag
-from mlflow.tracking import MlflowClient
-
 from conf import Config
 from tasks import store
 from tasks.tables import published_path
@@ -90,11 +87,16 @@ def flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def _params(d: dict) -> list[Param]:
+# MLflow is imported where a run is written, not with this module: it takes ~2 s to import, and every
+# flow imports this module before checking what its keys name (files, the cluster), which waited for it.
+
+def _params(d: dict) -> list:
+    from mlflow.entities import Param
     return [Param(k, str(v)[:MAX_PARAM]) for k, v in flatten(d).items()]
 
 
-def _metrics(d: dict, step: int = 0) -> list[Metric]:
+def _metrics(d: dict, step: int = 0) -> list:
+    from mlflow.entities import Metric
     now = int(time.time() * 1000)
     return [Metric(k, float(v), now, step) for k, v in d.items() if v is not None]
 
@@ -104,6 +106,7 @@ class FlowRun:
 
     def __init__(self, cfg: Config, flow: str, tags: dict | None = None):
         self.cfg, self.flow, self._extra_tags = cfg, flow, tags or {}
+        from mlflow.tracking import MlflowClient
         self.client = MlflowClient(tracking_uri(cfg))
         self._signal = None
         self._inputs: set[str] = set()
@@ -161,6 +164,7 @@ class FlowRun:
             self.client.log_batch(self.run_id, metrics=ms[i:i + 900])
 
     def set_tags(self, tags: dict):
+        from mlflow.entities import RunTag
         self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
 
     def log_artifact(self, path: Path, artifact_path: str | None = None):
@@ -193,6 +197,7 @@ class FlowRun:
         import json
 
         import pyarrow.parquet as pq
+        from mlflow.entities import Dataset, DatasetInput, InputTag
 
         from tasks.stimuli import dataset_dir, dataset_files, dataset_fingerprint, read_dataset
         inputs = []

@@ -309,3 +309,28 @@ def test_a_flow_started_afresh_prints_its_error_and_nothing_else(tmp_path):
     assert out.stderr.splitlines() == [
         "error: vision.steps: expected an integer, got '0100' (a leading zero or a:b is not a decimal number: "
         "write it in decimal digits)", "(run with --help for every key, its default and meaning)"], out.stderr
+
+
+# what a flow run as a script must not import before it has answered --help or a bad key
+HEAVY = ("ray", "torch", "mlflow", "pybullet", "matplotlib")
+PROBE = """import runpy, sys
+sys.argv = [sys.argv[1], *sys.argv[2:]]
+try:
+    runpy.run_path(sys.argv[0], run_name="__main__")
+except SystemExit as e:
+    print("exit", e.code, "loaded", *sorted(m for m in {heavy!r} if m in sys.modules))
+"""
+
+
+@pytest.mark.parametrize("flow, args, code", [
+    *[(f, ["--help"], 0) for f in ("grid_sweep", "data_sweep", "boundary", "transfer", "paper", "make_stimuli",
+                                   "calibrate")],
+    *[(f, ["grid.sigma=[abc]"], 2) for f in ("grid_sweep", "data_sweep", "boundary", "transfer", "paper",
+                                            "make_stimuli")],
+    ("paper", ["profile=nope"], 2)])
+def test_help_and_a_bad_key_answer_before_ray_torch_or_mlflow_load(flow, args, code):
+    """They took 4 s (grid_sweep) to 10 s (the CNN flows) to import before printing a word."""
+    out = subprocess.run([sys.executable, "-c", PROBE.format(heavy=HEAVY), f"flows/{flow}.py", *args], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert out.stdout.splitlines()[-1] == f"exit {code} loaded", (out.stdout[-500:], out.stderr[-500:])
+    assert ("error: " in out.stderr) == (code == 2)
