@@ -34,14 +34,28 @@ KERNEL_SETTINGS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")  # environment o
 
 
 def kernels(device) -> str:
-    """What computed an epoch on rank 0: the GPU's name, or torch's CPU instruction set, the CPU model
-    (oneDNN picks its kernels by it, apart from torch's) and any override of either. Another kind gives
-    other weights from the same seeds (README, determinism), so each epoch records it (read once per
-    worker process, which stays on one machine)."""
+    """What computes this worker's share of an epoch: the GPU's name, or torch's CPU instruction set, the
+    CPU model (oneDNN picks its kernels by it, apart from torch's) and any override of either. Another
+    kind gives other weights from the same seeds (README, determinism), so each epoch records it (read
+    once per worker process, which stays on one machine)."""
     if device.type == "cuda":
         return f"cuda:{torch.cuda.get_device_name(device)}"
     overrides = "".join(f" {k}={os.environ[k]}" for k in KERNEL_SETTINGS if k in os.environ)
     return f"cpu:{torch.backends.cpu.get_cpu_capability()} {cpu_model()}{overrides}"
+
+
+def every_worker(value: str, world: int) -> str:
+    """`value` from every data-parallel worker, each kind once, ' | ' between them (a collective: every
+    rank calls it). Each worker computes its share of every batch, so on a cluster of mixed nodes each
+    rank's kernels shape the weights, not rank 0's alone. Over gloo, a group of its own where the
+    workers' default is NCCL (GPUs: not run here)."""
+    if world == 1 or not torch.distributed.is_initialized():
+        return value
+    dist = torch.distributed
+    group = None if dist.get_backend() == "gloo" else dist.new_group(backend="gloo")
+    seen = [None] * world
+    dist.all_gather_object(seen, value, group=group)
+    return " | ".join(sorted(set(seen)))
 
 
 def train_loop(config: dict):
@@ -74,7 +88,7 @@ def train_loop(config: dict):
     last = spec.epochs - 1 if config.get("stop_after") is None else min(spec.epochs - 1, config["stop_after"])
     epochs = list(range(first, last + 1)) or ([spec.epochs - 1] if first >= spec.epochs else [])
     last_saved = step
-    ran_on = kernels(device)
+    ran_on = every_worker(kernels(device), world)
     for epoch in epochs:
         if epoch >= first:  # (an already finished run only re-reports its last epoch)
             stream.set_epoch(epoch)

@@ -1,5 +1,6 @@
 """CNNs end to end on real stimuli: networks, streaming data, exact resume, Ray Train sweep with MLflow."""
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -297,6 +298,29 @@ def test_two_ray_train_workers_train_the_one_workers_network(data_root):
     worst = max(float((v - rec["weights"][k]).abs().max()) for k, v in plain.state_dict().items())
     print(f"two workers vs one: largest weight difference {worst:.3g}")
     assert worst <= 1e-7, worst
+    # both workers' kernels, gathered: one machine, so one kind, named once
+    assert {h["kernels"] for h in rec["history"]} == {tcnn.kernels(torch.device("cpu"))}
+
+
+GATHER = """import sys, torch
+from tasks.cnn_train import every_worker
+rank, port = int(sys.argv[1]), sys.argv[2]
+torch.distributed.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
+print(every_worker(("cpu:AVX512 Intel Xeon", "cpu:AVX2 AMD EPYC")[rank], 2))
+torch.distributed.destroy_process_group()
+"""
+
+
+def test_a_training_records_the_kernels_of_every_worker():
+    """Each data-parallel worker computes its share of every batch, so a mixed cluster's record must
+    name each worker's kernels (it named rank 0's only). Two real gloo processes that report two kinds."""
+    from helpers import free_port
+    port, root = str(free_port()), Path(__file__).resolve().parents[1]
+    procs = [subprocess.Popen([sys.executable, "-c", GATHER, str(r), port], cwd=root, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for r in (0, 1)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
+    assert [o[0].strip() for o in outs] == ["cpu:AVX2 AMD EPYC | cpu:AVX512 Intel Xeon"] * 2
 
 
 # ------------------------------------------------------------------ the sweep flow
