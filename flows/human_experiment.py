@@ -20,10 +20,15 @@ import sys
 
 from conf import ConfigError
 from conf.cli import checked, help_if_asked, parse_cli
-from tasks.human_design import build_design, check_database, check_datasets, codes_path, db_path, load_images
-from tasks.preflight import check_listen, check_sqlite, check_writable, preflight
-from tasks.responses import responses_path
-from tasks.stimuli import ensure_datasets
+
+if __name__ == "__main__":  # --help: answered before the imports below load Ray
+    help_if_asked(sys.argv[1:], __doc__)
+
+from tasks.human_design import (build_design, check_database, check_datasets, codes_path, db_path,  # noqa: E402
+                                load_images)
+from tasks.preflight import check_listen, check_sqlite, check_writable, preflight  # noqa: E402
+from tasks.responses import responses_path  # noqa: E402
+from tasks.stimuli import ensure_datasets  # noqa: E402
 
 COMMANDS = ("serve", "export")
 

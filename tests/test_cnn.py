@@ -318,7 +318,11 @@ def test_a_training_records_the_kernels_of_every_worker():
     port, root = str(free_port()), Path(__file__).resolve().parents[1]
     procs = [subprocess.Popen([sys.executable, "-c", GATHER, str(r), port], cwd=root, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for r in (0, 1)]
-    outs = [p.communicate(timeout=120) for p in procs]
+    try:
+        outs = [p.communicate(timeout=120) for p in procs]
+    finally:  # one that died early leaves the other waiting for it in init_process_group
+        for p in procs:
+            p.kill()
     assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
     assert [o[0].strip() for o in outs] == ["cpu:AVX2 AMD EPYC | cpu:AVX512 Intel Xeon"] * 2
 

@@ -324,7 +324,7 @@ except SystemExit as e:
 
 @pytest.mark.parametrize("flow, args, code", [
     *[(f, ["--help"], 0) for f in ("grid_sweep", "data_sweep", "boundary", "transfer", "paper", "make_stimuli",
-                                   "calibrate")],
+                                   "calibrate", "human_experiment")],
     *[(f, ["grid.sigma=[abc]"], 2) for f in ("grid_sweep", "data_sweep", "boundary", "transfer", "paper",
                                             "make_stimuli")],
     ("paper", ["profile=nope"], 2)])
