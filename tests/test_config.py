@@ -10,6 +10,15 @@ from conf import ConfigError, config_from_argv, help_text, load_config
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def test_a_key_given_twice_takes_its_last_value():
+    """As the README says: a script's defaults, then the user's overrides (schedule/ray_job_submit.sh
+    sets profile=paper and ray.address=auto before the user's keys); an alias is its key."""
+    cfg = config_from_argv(["profile=paper", "grid.sigma=[0,0.1]", "ray_address=auto", "profile=laptop",
+                            "grid.sigma=[0.2]", "ray.address=127.0.0.1:6379"])
+    assert cfg.profile == "laptop" and cfg.stimuli.n_test == load_config("laptop").stimuli.n_test
+    assert cfg.grid.sigma == (0.2,) and cfg.ray.address == "127.0.0.1:6379"
+
+
 def test_profiles_load_into_a_frozen_typed_config():
     laptop, paper = load_config("laptop"), load_config("paper")
     assert paper.stimuli.n_train == 200_000 and paper.stimuli.n_test == 1000
