@@ -145,8 +145,8 @@ def _training_recipe(cfg: Config) -> str | None:
     if not differ:
         return None
 
-    def steps(conf):  # SGD steps of a 1,000-image training (Table 2's small rows)
-        return train_spec(conf, Trial("lenet", 1000, 0)).total_steps
+    # SGD steps of a 1,000-image training (Table 2's small rows), here and in the paper profile
+    mine, theirs = (train_spec(conf, Trial("lenet", 1000, 0)).total_steps for conf in (cfg, paper))
 
     def shown(v):
         if isinstance(v, bool):
@@ -154,9 +154,9 @@ def _training_recipe(cfg: Config) -> str | None:
         return f"{v:,g}" if isinstance(v, (int, float)) else str(v)
     line = "CNN training: " + ", ".join(f"cnn.{k} {shown(getattr(c, k))} (paper profile: {shown(getattr(p, k))})"
                                        for k in differ)
-    if (steps(cfg), c.batch_size) != (steps(paper), p.batch_size):
-        line += (f"; a 1,000-image network takes {steps(cfg):,} SGD steps of {c.batch_size} images (paper profile: "
-                 f"{steps(paper):,} of {p.batch_size})")
+    if (mine, c.batch_size) != (theirs, p.batch_size):
+        line += (f"; a 1,000-image network takes {mine:,} SGD steps of {c.batch_size} images (paper profile: "
+                 f"{theirs:,} of {p.batch_size})")
     return line + ". The CNN rows are not the paper profile's reproduction of the paper's."
 
 
