@@ -42,7 +42,7 @@ from tasks.preflight import preflight  # noqa: E402
 from tasks.runtime import init_ray  # noqa: E402
 from tasks.stimuli import ensure_datasets  # noqa: E402
 from tasks.tables import published_results  # noqa: E402
-from tasks.tracking import flow_run, ui_command  # noqa: E402
+from tasks.tracking import flow_run, ui_lines  # noqa: E402
 
 
 def check_inputs(cfg):
@@ -67,7 +67,7 @@ def main(argv=None):
             run.log_artifact(p, "reports")
         run.log_metrics({"sweep_seconds": time.perf_counter() - t0, "n_trainings": len(sweep["records"])})
     print((paths["table2_cnn_md"]).read_text())
-    print(f"reports in {paths['figure4'].parent}; done in {time.perf_counter() - t0:.0f} s; {ui_command(cfg)}")
+    print(f"reports in {paths['figure4'].parent}; done in {time.perf_counter() - t0:.0f} s\n{ui_lines(cfg, run)}")
     return sweep, paths
 
 

@@ -23,7 +23,7 @@ answer_early(__name__, __doc__)  # --help and a bad key: answered before the imp
 from tasks.experiment1 import check_forces, run_experiment1  # noqa: E402
 from tasks.flowrun import check_ipe_inputs  # noqa: E402
 from tasks.runtime import init_ray  # noqa: E402
-from tasks.tracking import flow_run, ui_command  # noqa: E402
+from tasks.tracking import flow_run, ui_lines  # noqa: E402
 
 # what results_digest covers: 2, the tables, the vision's accuracy and every prediction (1: the tables)
 RESULTS_DIGEST_KIND = "2"
@@ -53,7 +53,7 @@ def main(argv=None):
         print(f"NOTE: the previous run of this config ({previous.info.run_id}) has a results digest of an "
               f"older kind: not compared (results_changed=unknown)")
     print(f"artifacts: {out['folder']}")
-    print(f"MLflow run {run.run_id}; open the UI with:\n  {ui_command(cfg)}")
+    print(ui_lines(cfg, run))
     print(f"done in {time.perf_counter() - t0:.1f} s")
     return out
 

@@ -23,7 +23,7 @@ from tasks.experiment1 import check_forces  # noqa: E402
 from tasks.experiments34 import BOUNDARY_SETS, TRANSFER_SETS  # noqa: E402
 from tasks.flowrun import check_ipe_inputs  # noqa: E402
 from tasks.runtime import init_ray  # noqa: E402
-from tasks.tracking import flow_run, ui_command  # noqa: E402
+from tasks.tracking import flow_run, ui_lines  # noqa: E402
 from tasks.vision import check_vision  # noqa: E402
 
 
@@ -43,7 +43,7 @@ def main(argv=None):
     with flow_run(cfg, "paper") as run:
         out = run_paper(cfg, run)
     print(f"report: {out['files']['report_html']}\n        {out['files']['report_md']}")
-    print(f"MLflow run {run.run_id}; UI: {ui_command(cfg)}")
+    print(ui_lines(cfg, run))
     print("stage times: " + ", ".join(f"{k} {v:.0f}" for k, v in out["timings"].items()))
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return out

@@ -5,7 +5,7 @@ from conf.cli import checked, parse_cli
 from tasks.preflight import preflight
 from tasks.responses import check_responses
 from tasks.runtime import init_ray
-from tasks.tracking import flow_run, ui_command
+from tasks.tracking import flow_run, ui_lines
 from tasks.vision import check_vision
 
 
@@ -34,5 +34,5 @@ def report_flow(argv, doc: str, flow: str, work, datasets, report: str = "md") -
     with flow_run(cfg, flow) as run:
         out = work(cfg, run)
     print(out["files"][report].read_text())
-    print(f"artifacts: {out['folder']}\nMLflow run {run.run_id}; UI: {ui_command(cfg)}")
+    print(f"artifacts: {out['folder']}\n{ui_lines(cfg, run)}")
     return out

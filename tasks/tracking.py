@@ -43,6 +43,24 @@ def ui_command(cfg: Config) -> str:
     return f"mlflow ui --backend-store-uri {shlex.quote(uri)}"
 
 
+UI_ADDRESS = "http://127.0.0.1:5000"  # where `mlflow ui` serves unless told otherwise
+
+
+def run_page(cfg: Config, experiment_id: str, run_id: str) -> str:
+    """A run's page in the UI: on the tracking server, else where ui_command's `mlflow ui` serves it.
+    `workflowType=machine_learning` is the UI's "Model training" view: MLflow 3.18's UI opens an
+    experiment in its GenAI view, which offers to set up tracing and lists no runs (seen in chromium)."""
+    uri = tracking_uri(cfg)
+    base = uri.rstrip("/") if uri.startswith(("http://", "https://")) else UI_ADDRESS
+    return f"{base}/#/experiments/{experiment_id}/runs/{run_id}?workflowType=machine_learning"
+
+
+def ui_lines(cfg: Config, run) -> str:
+    """What a flow prints last about tracking: its parent run, how to open the UI, and the run's page."""
+    return (f"MLflow run {run.run_id}; open the UI with:\n  {ui_command(cfg)}\n"
+            f"this run in the UI: {run_page(cfg, run.experiment_id, run.run_id)}")
+
+
 def code_version() -> dict:
     """The git commit of the code that ran, and whether the tree had uncommitted changes (a new file not
     yet added counts: it ran too). PHYSCENE_GIT_COMMIT and PHYSCENE_GIT_DIRTY, when set, win: `ray job

@@ -1,16 +1,23 @@
-"""tasks/tracking.py on a real MLflow SQLite store: URIs, the UI command, code version, a killed run."""
+"""tasks/tracking.py on a real MLflow SQLite store: URIs, the UI command and a run's page in a real
+`mlflow ui` under chromium, code version, a killed run."""
 import os
+import shlex
 import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
+import urllib.request
+from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
 
 from conf import config_from_argv
 from tasks import tracking
-from tasks.tracking import Terminated, code_version, flow_run, tracking_uri, ui_command
+from helpers import chromium, free_port
+from tasks.tracking import Terminated, code_version, flow_run, run_page, tracking_uri, ui_command, ui_lines
 
 
 def test_store_uris_and_the_ui_command(tmp_path, monkeypatch):
@@ -26,6 +33,50 @@ def test_store_uris_and_the_ui_command(tmp_path, monkeypatch):
     assert tracking_uri(config_from_argv(["tracking.uri=./mlruns"])) == str(tmp_path / "mlruns")  # a file store
     spaced = config_from_argv([f"data_root={tmp_path / 'my data'}"])  # the printed command survives the shell
     assert ui_command(spaced) == f"mlflow ui --backend-store-uri 'sqlite:///{tmp_path / 'my data' / 'mlflow.db'}'"
+    assert run_page(cfg, "3", "ab12") == "http://127.0.0.1:5000/#/experiments/3/runs/ab12?workflowType=machine_learning"
+    assert run_page(config_from_argv(["tracking.uri=https://mlflow.lab/"]), "3", "ab12") == \
+        "https://mlflow.lab/#/experiments/3/runs/ab12?workflowType=machine_learning"
+
+
+def test_the_printed_run_page_shows_the_run_in_the_ui(tmp_path):
+    """The printed `mlflow ui` command serves the printed page, and chromium shows the run there in the
+    UI's model-training view; without workflowType=machine_learning, MLflow 3's UI shows it as a GenAI
+    evaluation. The UI runs on a port of its own (the printed page names the command's default, 5000)."""
+    cfg = config_from_argv([f"data_root={tmp_path}"])
+    with flow_run(cfg, "ui_check") as run:
+        run.set_tags({"seen_in_the_ui": "yes"})
+    _, command, page_line = ui_lines(cfg, run).splitlines()
+    printed_page = run_page(cfg, run.experiment_id, run.run_id)
+    assert page_line.endswith(printed_page) and command.strip() == ui_command(cfg)
+    port = free_port()
+    argv = shlex.split(command) + ["--port", str(port), "--workers", "1"]
+    argv[0] = str(Path(sys.executable).parent / argv[0])  # this venv's mlflow
+    # without MLflow's job runner (a queue for GenAI jobs, and its worker processes): not what is checked
+    env = dict(os.environ, MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false")
+    ui = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        while True:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
+                break
+            except OSError:
+                assert time.time() < deadline and ui.poll() is None, f"mlflow ui did not start: {ui.poll()}"
+                time.sleep(0.5)
+        url = printed_page.replace(":5000/", f":{port}/")
+        seen = {}
+        with chromium() as browser:
+            for u in (url, url.split("?")[0]):
+                page = browser.new_page()  # a context of its own: nothing stored by the other visit
+                page.goto(u)
+                page.wait_for_selector("text=seen_in_the_ui", timeout=60000)  # the run's own tag: its page
+                seen[u] = page.inner_text("body")
+        assert "Model registry" in seen[url] and "Evaluation runs" not in seen[url]
+        plain = seen[url.split("?")[0]]  # the view the parameter avoids
+        assert "Evaluation runs" in plain and "Model registry" not in plain
+    finally:
+        os.killpg(ui.pid, signal.SIGKILL)
+        ui.wait()
 
 
 def test_the_code_version_comes_from_git_or_from_the_job_env(monkeypatch, tmp_path):
