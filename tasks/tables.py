@@ -84,13 +84,24 @@ def rows_csv(rows: list[dict]) -> str:
 
 def heatmap_png(grids: dict[str, list[dict]], key: str = "acc_all") -> bytes:
     """One accuracy heat-map per grid (title -> rows), the published Table 1 first."""
+    import matplotlib.pyplot as plt
+    fig = heatmap_figure(grids, key)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def heatmap_figure(grids: dict[str, list[dict]], key: str = "acc_all"):
+    """The heat-maps' matplotlib figure (heatmap_png's picture)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     pub = published_table1()
     panels = {"paper (Table 1)": [{"sigma": s, "phi": p, key: v} for (s, p), v in pub.items()], **grids}
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.2), squeeze=False)
+    # constrained: room for every panel's own sigma label and ticks (they overlapped the panel to the left)
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.2), squeeze=False, layout="constrained")
     for ax, (title, rows) in zip(axes[0], panels.items()):
         sigmas = sorted({r["sigma"] for r in rows})
         phis = sorted({r["phi"] for r in rows})
@@ -109,7 +120,4 @@ def heatmap_png(grids: dict[str, list[dict]], key: str = "acc_all") -> bytes:
         ax.set_ylabel("sigma", fontsize=8)
         ax.set_title(title, fontsize=8)
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="accuracy (%)")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return buf.getvalue()
+    return fig

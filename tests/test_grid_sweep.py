@@ -21,7 +21,7 @@ from tasks.runtime import blas_kernels
 from tasks.stimuli import dataset_fingerprint, ensure_datasets, geometry_fingerprint, read_dataset
 from tasks.store import table_digest
 from tasks.store import file_digest
-from tasks.tables import published_path
+from tasks.tables import heatmap_figure, heatmap_png, published_path
 from tasks.tracking import tracking_uri
 from helpers import TINY_GRID
 
@@ -294,3 +294,21 @@ def test_a_worker_killed_mid_task_is_retried_without_changing_results(first_run,
     clean = run_grid(config_from_argv([f"data_root={tmp_path}/clean", *args[1:]]), scenes, model="ipe_perfect",
                      force_scale=350.0, inputs_digest="kill", progress=False)
     assert killed.to_pylist() == clean.to_pylist()
+
+
+def test_the_heat_maps_labels_stay_clear_of_the_panel_beside_them():
+    """Each panel's sigma label and ticks sit right of the panel before it (they overlapped it)."""
+    import matplotlib.pyplot as plt
+    rows = [{"sigma": s, "phi": p, "acc_all": 60.0 + 10 * s + p / 10} for s in (0, 0.1) for p in (0, 40)]
+    grids = {"ipe (literal)": rows, "ipe (calibrated)": rows, "ipe_perfect (literal)": rows}
+    fig = heatmap_figure(grids)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    axes = [ax for ax in fig.axes if ax.get_title()]  # the panels, not the colour bar
+    assert [ax.get_title() for ax in axes] == ["paper (Table 1)", *grids]
+    for left, right in zip(axes, axes[1:]):
+        label = right.yaxis.get_tightbbox(renderer)  # the sigma label and the tick labels
+        assert label.x0 >= left.get_window_extent(renderer).x1, (left.get_title(), right.get_title())
+    plt.close(fig)
+    assert heatmap_png(grids)[:8] == b"\x89PNG\r\n\x1a\n"
+
