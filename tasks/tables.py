@@ -84,8 +84,8 @@ def rows_csv(rows: list[dict]) -> str:
 
 def heatmap_png(grids: dict[str, list[dict]], key: str = "acc_all") -> bytes:
     """One accuracy heat-map per grid (title -> rows), the published Table 1 first."""
+    fig = heatmap_figure(grids, key)  # selects the Agg backend before pyplot is imported here
     import matplotlib.pyplot as plt
-    fig = heatmap_figure(grids, key)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
