@@ -1,7 +1,7 @@
 """Would re-posing a call's bodies, instead of making them anew for every run, keep the runs' numbers?
 
-pybullet's createMultiBody costs about 0.3 ms a block (the server serializes each new body for the
-client), over a millisecond of a 4-block run's ~6 ms; re-posing a body costs microseconds. ipe/physics.py
+Making a body (pybullet's createMultiBody) costs a few hundred microseconds a block, re-posing one a
+few; the script times both (placement_ms). ipe/physics.py
 removes and recreates the tower's bodies for every run (_World.place). This script runs the same calls
 (a fresh world, 20 runs) both ways: as ipe/physics.py does, and with the first run's bodies kept,
 sent far apart for one collision pass between runs (so Bullet drops their contact manifolds, as removing
@@ -54,6 +54,25 @@ class PooledWorld(ph._World):
         return self.bodies
 
 
+def placement_ms(p: ph.PhysicsParams, repeats: int = 200) -> dict:
+    """ms to place a 4-block tower: removed and made anew (with its friction settings), or re-posed at rest."""
+    world = ph._World()
+    world.reset(p)
+    start = ph.start_positions([0.0] * 4, [0.0] * 4, p.block_size)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        world.place(start, p)
+    made = (time.perf_counter() - t) / repeats
+    c, t = world.client, time.perf_counter()
+    for _ in range(repeats):
+        for b, q in zip(world.bodies, start):
+            pb.resetBasePositionAndOrientation(b, q.tolist(), (0, 0, 0, 1), physicsClientId=c)
+            pb.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+    reposed = (time.perf_counter() - t) / repeats
+    pb.disconnect(c)
+    return {"made_anew": 1e3 * made, "reposed": 1e3 * reposed}
+
+
 def end_poses(world):
     return [pb.getBasePositionAndOrientation(b, physicsClientId=world.client) for b in world.bodies]
 
@@ -102,10 +121,13 @@ def main(argv=None):
     ap.add_argument("--towers", type=int, default=20)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "pooled_bodies.json")
     args = ap.parse_args(argv)
-    out = compare(args.towers, ph.PhysicsParams(force_scale=SCALE))
+    p = ph.PhysicsParams(force_scale=SCALE)
+    out = {**compare(args.towers, p), "placement_ms_4_blocks": placement_ms(p)}
     print(f"{out['runs']} runs in {out['calls']} calls: bit-identical end poses {out['bit_identical_end_poses']} "
           f"({out['bit_identical_first_runs_of_a_call']} of them a call's first run), same fall {out['same_fall']}; "
           f"ms a run: recreated {out['ms_per_run_recreated']:.2f}, pooled {out['ms_per_run_pooled']:.2f}")
+    print(f"placing 4 blocks: made anew {out['placement_ms_4_blocks']['made_anew']:.3f} ms, "
+          f"re-posed {out['placement_ms_4_blocks']['reposed']:.3f} ms")
     for label, row in out["per_setting"].items():
         print(f"  {label}: bit-identical {row['bit_identical']}/{row['runs']}, same fall {row['same_fall']}")
     write_json(out, args.out)

@@ -43,22 +43,26 @@ def ui_command(cfg: Config) -> str:
     return f"mlflow ui --backend-store-uri {shlex.quote(uri)}"
 
 
-UI_ADDRESS = "http://127.0.0.1:5000"  # where `mlflow ui` serves unless told otherwise
-
-
-def run_page(cfg: Config, experiment_id: str, run_id: str) -> str:
-    """A run's page in the UI: on the tracking server, else where ui_command's `mlflow ui` serves it.
+def run_page(cfg: Config, experiment_id: str, run_id: str) -> str | None:
+    """A run's page in the UI: on the tracking server, else where ui_command's `mlflow ui` serves it
+    (127.0.0.1:5000, or MLFLOW_HOST and MLFLOW_PORT, which it reads too); None for a Databricks store.
     `workflowType=machine_learning` is the UI's "Model training" view: MLflow 3.18's UI opens an
     experiment in its GenAI view, which offers to set up tracing and lists no runs (seen in chromium)."""
     uri = tracking_uri(cfg)
-    base = uri.rstrip("/") if uri.startswith(("http://", "https://")) else UI_ADDRESS
+    if uri.startswith(("http://", "https://")):
+        base = uri.rstrip("/")
+    elif uri.split(":")[0] in ("databricks", "databricks-uc", "uc"):
+        return None
+    else:
+        base = f"http://{os.environ.get('MLFLOW_HOST', '127.0.0.1')}:{os.environ.get('MLFLOW_PORT', '5000')}"
     return f"{base}/#/experiments/{experiment_id}/runs/{run_id}?workflowType=machine_learning"
 
 
 def ui_lines(cfg: Config, run) -> str:
     """What a flow prints last about tracking: its parent run, how to open the UI, and the run's page."""
-    return (f"MLflow run {run.run_id}; open the UI with:\n  {ui_command(cfg)}\n"
-            f"this run in the UI: {run_page(cfg, run.experiment_id, run.run_id)}")
+    page = run_page(cfg, run.experiment_id, run.run_id)
+    return (f"MLflow run {run.run_id}; open the UI with:\n  {ui_command(cfg)}"
+            + (f"\nthis run in the UI: {page}" if page else ""))
 
 
 def code_version() -> dict:

@@ -311,4 +311,3 @@ def test_the_heat_maps_labels_stay_clear_of_the_panel_beside_them():
         assert label.x0 >= left.get_window_extent(renderer).x1, (left.get_title(), right.get_title())
     plt.close(fig)
     assert heatmap_png(grids)[:8] == b"\x89PNG\r\n\x1a\n"
-

@@ -22,7 +22,8 @@ from tasks.tracking import Terminated, code_version, flow_run, run_page, trackin
 
 def test_store_uris_and_the_ui_command(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    for var in ("MLFLOW_TRACKING_URI", "MLFLOW_HOST", "MLFLOW_PORT"):
+        monkeypatch.delenv(var, raising=False)
     cfg = config_from_argv(["tracking.uri=sqlite:///runs/mlflow.db"])
     assert tracking_uri(cfg) == f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}"  # works from any folder
     assert ui_command(cfg) == f"mlflow ui --backend-store-uri sqlite:///{tmp_path / 'runs' / 'mlflow.db'}"
@@ -36,24 +37,32 @@ def test_store_uris_and_the_ui_command(tmp_path, monkeypatch):
     assert run_page(cfg, "3", "ab12") == "http://127.0.0.1:5000/#/experiments/3/runs/ab12?workflowType=machine_learning"
     assert run_page(config_from_argv(["tracking.uri=https://mlflow.lab/"]), "3", "ab12") == \
         "https://mlflow.lab/#/experiments/3/runs/ab12?workflowType=machine_learning"
+    monkeypatch.setenv("MLFLOW_PORT", "5077")  # mlflow ui serves there, so the page is there
+    assert run_page(cfg, "3", "ab12").startswith("http://127.0.0.1:5077/#/experiments/3/")
+    assert run_page(config_from_argv(["tracking.uri=databricks"]), "3", "ab12") is None  # no page to print
 
 
-def test_the_printed_run_page_shows_the_run_in_the_ui(tmp_path):
+def test_the_printed_run_page_shows_the_run_in_the_ui(tmp_path, monkeypatch):
     """The printed `mlflow ui` command serves the printed page, and chromium shows the run there in the
-    UI's model-training view; without workflowType=machine_learning, MLflow 3's UI shows it as a GenAI
-    evaluation. The UI runs on a port of its own (the printed page names the command's default, 5000)."""
+    UI's model-training view (MLflow 3.18 shows it as a GenAI evaluation without workflowType; the test
+    fails with the parameter dropped). The UI runs on a port of its own, given as MLFLOW_PORT."""
+    for var in ("MLFLOW_TRACKING_URI", "MLFLOW_HOST"):
+        monkeypatch.delenv(var, raising=False)
+    port = free_port()
+    monkeypatch.setenv("MLFLOW_PORT", str(port))
     cfg = config_from_argv([f"data_root={tmp_path}"])
     with flow_run(cfg, "ui_check") as run:
         run.set_tags({"seen_in_the_ui": "yes"})
     _, command, page_line = ui_lines(cfg, run).splitlines()
-    printed_page = run_page(cfg, run.experiment_id, run.run_id)
-    assert page_line.endswith(printed_page) and command.strip() == ui_command(cfg)
-    port = free_port()
-    argv = shlex.split(command) + ["--port", str(port), "--workers", "1"]
+    page_url = run_page(cfg, run.experiment_id, run.run_id)
+    assert page_line.endswith(page_url) and command.strip() == ui_command(cfg) and f":{port}/" in page_url
+    argv = shlex.split(command) + ["--workers", "1"]
     argv[0] = str(Path(sys.executable).parent / argv[0])  # this venv's mlflow
     # without MLflow's job runner (a queue for GenAI jobs, and its worker processes): not what is checked
     env = dict(os.environ, MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false")
-    ui = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
+    log = tmp_path / "mlflow_ui.log"  # why a UI that exits did so, in the failure message
+    with open(log, "w") as out:
+        ui = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     try:
         deadline = time.time() + 120
         while True:
@@ -61,21 +70,20 @@ def test_the_printed_run_page_shows_the_run_in_the_ui(tmp_path):
                 urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
                 break
             except OSError:
-                assert time.time() < deadline and ui.poll() is None, f"mlflow ui did not start: {ui.poll()}"
+                assert time.time() < deadline and ui.poll() is None, \
+                    f"mlflow ui did not start (exit {ui.poll()}):\n" + log.read_text()[-3000:]
                 time.sleep(0.5)
-        url = printed_page.replace(":5000/", f":{port}/")
-        seen = {}
         with chromium() as browser:
-            for u in (url, url.split("?")[0]):
-                page = browser.new_page()  # a context of its own: nothing stored by the other visit
-                page.goto(u)
-                page.wait_for_selector("text=seen_in_the_ui", timeout=60000)  # the run's own tag: its page
-                seen[u] = page.inner_text("body")
-        assert "Model registry" in seen[url] and "Evaluation runs" not in seen[url]
-        plain = seen[url.split("?")[0]]  # the view the parameter avoids
-        assert "Evaluation runs" in plain and "Model registry" not in plain
+            page = browser.new_page()
+            page.goto(page_url)
+            page.wait_for_selector("text=seen_in_the_ui", timeout=60000)  # the run's own tag: its page
+            page.wait_for_selector("text=Model registry", timeout=60000)  # the model-training sidebar
+            assert "Evaluation runs" not in page.inner_text("body")  # the GenAI sidebar's
     finally:
-        os.killpg(ui.pid, signal.SIGKILL)
+        try:
+            os.killpg(ui.pid, signal.SIGKILL)
+        except ProcessLookupError:  # it had exited already (the assertion above says why)
+            pass
         ui.wait()
 
 
