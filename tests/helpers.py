@@ -4,6 +4,7 @@ import json
 import socket
 import threading
 import time
+import urllib.request
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -119,3 +120,17 @@ def free_ports(n: int) -> list[int]:
     finally:
         for s in socks:
             s.close()
+
+
+def wait_for_http(url: str, proc, log: Path, what: str, timeout: float = 120):
+    """Until `url` answers: a server started as the subprocess `proc`, writing to `log`. A server that
+    exits or does not answer in time fails the test with its exit status and its log's tail."""
+    deadline = time.time() + timeout
+    while True:
+        try:
+            urllib.request.urlopen(url, timeout=2)
+            return
+        except OSError:
+            assert time.time() < deadline and proc.poll() is None, \
+                f"{what} did not start (exit {proc.poll()}):\n" + log.read_text()[-3000:]
+            time.sleep(0.5)

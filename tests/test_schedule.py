@@ -7,14 +7,12 @@ import signal
 import subprocess
 import sys
 import tempfile
-import time
-import urllib.request
 from pathlib import Path
 
 import pyarrow.parquet as pq
 from mlflow.tracking import MlflowClient
 
-from helpers import TINY_GRID, free_ports
+from helpers import TINY_GRID, free_ports, wait_for_http
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,15 +36,7 @@ def test_ray_job_submit_runs_the_grid_sweep_on_the_cluster(tmp_path):
                                  f"--temp-dir={temp}", *[f"--{k}={v}" for k, v in ports.items()]],
                                 env=env, start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
     try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                urllib.request.urlopen(f"http://127.0.0.1:{dashboard}/api/version", timeout=2)
-                break
-            except OSError:
-                assert time.time() < deadline and head.poll() is None, \
-                    f"the Ray head did not start (exit {head.poll()}):\n" + head_log.read_text()[-3000:]
-                time.sleep(0.5)
+        wait_for_http(f"http://127.0.0.1:{dashboard}/api/version", head, head_log, "the Ray head")
         data = tmp_path / "shared"
         job = subprocess.run(["bash", "schedule/ray_job_submit.sh", *TINY_GRID], cwd=ROOT, capture_output=True, text=True,
                              env=dict(env, RAY_DASHBOARD=f"http://127.0.0.1:{dashboard}", DATA_ROOT=str(data)),

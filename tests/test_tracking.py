@@ -8,7 +8,6 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -16,7 +15,7 @@ from mlflow.tracking import MlflowClient
 
 from conf import config_from_argv
 from tasks import tracking
-from helpers import chromium, free_port
+from helpers import chromium, free_port, wait_for_http
 from tasks.tracking import Terminated, code_version, flow_run, run_page, tracking_uri, ui_command, ui_lines
 
 
@@ -64,15 +63,7 @@ def test_the_printed_run_page_shows_the_run_in_the_ui(tmp_path, monkeypatch):
     with open(log, "w") as out:
         ui = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
-                break
-            except OSError:
-                assert time.time() < deadline and ui.poll() is None, \
-                    f"mlflow ui did not start (exit {ui.poll()}):\n" + log.read_text()[-3000:]
-                time.sleep(0.5)
+        wait_for_http(f"http://127.0.0.1:{port}/health", ui, log, "mlflow ui")
         with chromium() as browser:
             page = browser.new_page()
             page.goto(page_url)
