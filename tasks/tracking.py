@@ -19,6 +19,7 @@ from tasks.tables import published_path
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_PARAM = 6000  # MLflow's limit on a param value's length
+DATABRICKS_STORES = ("databricks", "databricks-uc", "uc")  # store URIs (and schemes) that are no folder or server
 
 
 def tracking_uri(cfg: Config) -> str:
@@ -29,7 +30,7 @@ def tracking_uri(cfg: Config) -> str:
         return f"sqlite:///{(Path(cfg.data_root) / 'mlflow.db').resolve()}"
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
         return f"sqlite:///{Path(uri[len('sqlite:///'):]).resolve()}"
-    if ":" not in uri and uri not in ("databricks", "databricks-uc", "uc"):  # a plain folder: MLflow's file store
+    if ":" not in uri and uri not in DATABRICKS_STORES:  # a plain folder: MLflow's file store
         return str(Path(uri).resolve())
     return uri
 
@@ -51,7 +52,7 @@ def run_page(cfg: Config, experiment_id: str, run_id: str) -> str | None:
     uri = tracking_uri(cfg)
     if uri.startswith(("http://", "https://")):
         base = uri.rstrip("/")
-    elif uri.split(":")[0] in ("databricks", "databricks-uc", "uc"):
+    elif uri.split(":")[0] in DATABRICKS_STORES:
         return None
     else:
         base = f"http://{os.environ.get('MLFLOW_HOST', '127.0.0.1')}:{os.environ.get('MLFLOW_PORT', '5000')}"
