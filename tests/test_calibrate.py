@@ -10,6 +10,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from conf import config_from_argv
+from conf.cli import checked
 from tasks import calibration
 from tasks.grid import stage_dir
 from tasks.stimuli import geometry_fingerprint
@@ -132,9 +133,13 @@ def test_the_fit_is_a_scale_of_the_search_range_and_an_end_of_it_is_flagged(caps
     assert "is an end of the search range [100, 1000]" in capsys.readouterr().out
 
 
-def test_bad_options_and_a_grid_other_than_table_1s_stop_before_any_work(tmp_path):
-    py = sys.executable
-    for args, words in ((["--coarse=1"], "--coarse must be >= 3"), (["--lo=5", "--hi=2"], "need 0 < lo < hi"),
+def test_bad_options_and_a_grid_other_than_table_1s_stop_before_any_work(tmp_path, capsys):
+    """The command line itself once (exit 2, one error line); every other case through the same
+    checked(main) the command line calls, in this process: a Python start with Ray costs ~2 s a case."""
+    out = subprocess.run([sys.executable, "flows/calibrate.py", f"data_root={tmp_path}", "--coarse=1"], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert out.returncode == 2 and "error: --coarse must be >= 3" in out.stderr, out.stderr
+    for args, words in ((["--lo=5", "--hi=2"], "need 0 < lo < hi"),
                         (["--step=2"], "--step: unknown option"), (["grid.sigma=[0,0.1]"], "grid.sigma / grid.phi"),
                         (["--model=lenet"], "--model: 'lenet' is not a model; choose from ipe, ipe_perfect"),
                         (["--model=ipe", "vision.max_blocks=3"], "vision.max_blocks"),
@@ -146,7 +151,8 @@ def test_bad_options_and_a_grid_other_than_table_1s_stop_before_any_work(tmp_pat
                                                 "chosen with --model=ipe_perfect"),
                         (["grid.forces=[calibrated]"], "grid.forces: calibrate does not read it"),
                         (["physics.force_scale=1"], "physics.force_scale: calibrate does not read it")):
-        out = subprocess.run([py, "flows/calibrate.py", f"data_root={tmp_path}", *args], cwd=ROOT,
-                             capture_output=True, text=True)
-        assert out.returncode == 2 and "error: " in out.stderr and words in out.stderr, (args, out.stderr)
+        with pytest.raises(SystemExit) as stop:
+            checked(calibrate.main, [f"data_root={tmp_path}", *args])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.startswith("error: ") and words in err, (args, err)
     assert list(tmp_path.iterdir()) == []  # no stimuli, no MLflow store

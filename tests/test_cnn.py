@@ -242,14 +242,23 @@ def test_resumed_training_equals_an_uninterrupted_one(data_root, tmp_path):
         assert torch.equal(v, w), k
 
 
-def test_ray_train_resumes_from_its_checkpoint(data_root):
+def test_ray_train_resumes_from_its_checkpoint_and_trains_a_damaged_run_again(data_root):
     """A TorchTrainer stopped after epoch 0, refit with the same RunConfig name, ends with the weights of a
-    plain uninterrupted loop."""
+    plain uninterrupted loop.
+
+    Ray Train rewrites its checkpoint snapshot in place: a kill can leave it cut short, and a cleanup
+    stopped half way can leave it naming a deleted checkpoint, and Ray then refuses the run for ever. Such
+    a run is moved aside and trained from the start, to the numbers of the undamaged one. (One test: the
+    stopped run is made once, for both; each Ray Train fit costs ~30 s of process starts here.)"""
+    import shutil
     cfg = cfg_for(data_root, "cnn.sizes=[200]", "cnn.lenet_size=32", "cnn.epochs=3", "cnn.min_steps=0",
                   "cnn.warmup_steps=5", "cnn.batch_size=32", "cnn.keep_checkpoints=true")
     t = tcnn.Trial("lenet", 200, 0)
     first = tcnn.fit_trial(cfg, t, gpu=False, stop_after=0)
     assert first["predictions"] is None and [h["epoch"] for h in first["history"]] == [0]
+    folder = first["storage"]
+    stopped = folder.with_name(folder.name + ".stopped")
+    shutil.copytree(folder, stopped)  # the run as the stop left it, damaged below
     rec = tcnn.fit_trial(cfg, t, gpu=False)
     assert [h["epoch"] for h in rec["history"]] == [0, 1, 2]
     assert rec["history"][0] == first["history"][0]  # restored from the checkpoint, not trained (and timed) again
@@ -261,17 +270,8 @@ def test_ray_train_resumes_from_its_checkpoint(data_root):
     for k, v in plain.state_dict().items():
         assert torch.equal(v, rec["weights"][k]), k
 
-
-def test_a_damaged_ray_train_run_is_trained_again_not_resumed(data_root):
-    """Ray Train rewrites its checkpoint snapshot in place: a kill can leave it cut short, and a cleanup
-    stopped half way can leave it naming a deleted checkpoint, and Ray then refuses the run for ever. Such
-    a run is moved aside and trained from the start, to the numbers of an undamaged one."""
-    import shutil
-    cfg = cfg_for(data_root, "cnn.sizes=[200]", "cnn.lenet_size=32", "cnn.epochs=2", "cnn.min_steps=0",
-                  "cnn.warmup_steps=5", "cnn.batch_size=32", "cnn.keep_checkpoints=true")
-    t = tcnn.Trial("lenet", 200, 0)
-    first = tcnn.fit_trial(cfg, t, gpu=False, stop_after=0)
-    folder = first["storage"]
+    shutil.rmtree(folder)
+    stopped.rename(folder)
     snapshot = folder / tcnn.SNAPSHOT
     assert tcnn.resume_problem(folder) is None and tcnn.resume_problem(folder.parent / "none") is None
     good = snapshot.read_text()
@@ -283,11 +283,12 @@ def test_a_damaged_ray_train_run_is_trained_again_not_resumed(data_root):
     snapshot.write_text(good)
     shutil.rmtree(folder / checkpoint)
     assert f"checkpoint {checkpoint} is gone" in tcnn.resume_problem(folder)
-    rec = tcnn.fit_trial(cfg, t, gpu=False)  # Ray itself: CheckpointManagerInitializationError
-    assert [h["epoch"] for h in rec["history"]] == [0, 1] and (folder.parent / f"{folder.name}.unusable").is_dir()
-    assert rec["history"][0]["train_loss"] == first["history"][0]["train_loss"]  # trained again, the same
-    for k, v in first["weights"].items():  # epoch 0's weights differ from the end's: a real second epoch
-        assert not torch.equal(v, rec["weights"][k]) or k.endswith("num_batches_tracked")
+    again = tcnn.fit_trial(cfg, t, gpu=False)  # Ray itself: CheckpointManagerInitializationError
+    assert [h["epoch"] for h in again["history"]] == [0, 1, 2] and (folder.parent / f"{folder.name}.unusable").is_dir()
+    assert again["history"][0]["train_loss"] == first["history"][0]["train_loss"]  # trained again, the same
+    assert again["history"][0]["epoch_seconds"] != first["history"][0]["epoch_seconds"]  # not restored
+    for k, v in rec["weights"].items():  # the end of the undamaged run, to the bit
+        assert torch.equal(v, again["weights"][k]), k
 
 
 def test_two_ray_train_workers_train_the_one_workers_network(data_root):
