@@ -23,12 +23,13 @@ import pybullet as pb
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from conf.config import PhysicsConf  # noqa: E402
 from ipe import physics as ph  # noqa: E402
 from ipe.seeding import rng_for  # noqa: E402
 from ipe.world import offset_sd_for, sample_tower  # noqa: E402
 from tasks.store import write_json  # noqa: E402
 
-SCALE = 461.0  # the calibrated force scale (conf's default)
+SCALE = float(PhysicsConf().force_scale)  # the calibrated force scale, conf's default
 SETTINGS = ((0.0, 0.0), (0.1, 0.0), (0.05, 40.0))  # (sigma, phi): unforced, noisy, calibrated force
 RUNS_PER_CALL = 20
 
@@ -79,7 +80,7 @@ def end_poses(world):
 
 def compare(n_towers: int, p: ph.PhysicsParams) -> dict:
     made, pooled = ph._World(), PooledWorld()
-    n = same_bits = same_fall = same_first = 0
+    same_first = 0
     per_setting = {f"sigma={s:g} phi={f:g}": {"runs": 0, "bit_identical": 0, "same_fall": 0} for s, f in SETTINGS}
     t_made = t_pooled = 0.0
     rng = rng_for("pooled_bodies")
@@ -88,6 +89,7 @@ def compare(n_towers: int, p: ph.PhysicsParams) -> dict:
         for sigma, phi in SETTINGS:
             made.reset(p)
             pooled.reset(p)
+            row = per_setting[f"sigma={sigma:g} phi={phi:g}"]
             for r in range(RUNS_PER_CALL):
                 noise, angles = ph._run_draws(rng_for("pooled_bodies", i, r, sigma, phi), 4, sigma, p)
                 start = ph.start_positions(bx + noise[:, 0], by + noise[:, 1], p.block_size)
@@ -99,18 +101,17 @@ def compare(n_towers: int, p: ph.PhysicsParams) -> dict:
                 t_pooled += time.perf_counter() - t1
                 t_made += t1 - t0
                 bits = end_poses(made) == end_poses(pooled)
-                n += 1
-                same_bits += bits
-                same_fall += a[0] == b[0]
-                same_first += bits and r == 0
-                row = per_setting[f"sigma={sigma:g} phi={phi:g}"]
                 row["runs"] += 1
                 row["bit_identical"] += bits
                 row["same_fall"] += a[0] == b[0]
+                same_first += bits and r == 0
     for w in (made, pooled):
         pb.disconnect(w.client)
-    return {"runs": n, "calls": n // RUNS_PER_CALL, "bit_identical_end_poses": same_bits,
-            "bit_identical_first_runs_of_a_call": same_first, "same_fall": same_fall,
+    n = sum(row["runs"] for row in per_setting.values())
+    return {"runs": n, "calls": n // RUNS_PER_CALL,
+            "bit_identical_end_poses": sum(row["bit_identical"] for row in per_setting.values()),
+            "bit_identical_first_runs_of_a_call": same_first,
+            "same_fall": sum(row["same_fall"] for row in per_setting.values()),
             "ms_per_run_recreated": 1e3 * t_made / n, "ms_per_run_pooled": 1e3 * t_pooled / n,
             "maximal_coordinates": p.maximal_coordinates, "force_scale": p.force_scale,
             "per_setting": per_setting}
