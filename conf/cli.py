@@ -59,6 +59,18 @@ def checked(check: Callable, *args):
         _exit(e)
 
 
+def run_script(main: Callable, *args):
+    """A flow's command line: main(*args), where Ctrl-C ends it as SIGTERM does, with one line and no
+    traceback (Ray's, from inside ray.wait, told a user nothing), exit 130. Its MLflow run ends KILLED
+    (tasks.tracking.FlowRun), and every stage, cell and training is written whole, so a rerun goes on."""
+    try:
+        return main(*args)
+    except KeyboardInterrupt:
+        print("interrupted (Ctrl-C): what had finished is stored; the same command goes on from there",
+              file=sys.stderr)
+        raise SystemExit(130) from None
+
+
 def _exit(e: ConfigError):
     print(f"error: {e}\n(run with --help for every key, its default and meaning)", file=sys.stderr)
     raise SystemExit(2) from None

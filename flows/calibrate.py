@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from conf import ConfigError, config_from_argv  # noqa: E402
-from conf.cli import checked, help_if_asked  # noqa: E402
+from conf.cli import checked, help_if_asked, run_script  # noqa: E402
 
 if __name__ == "__main__":  # --help: answered before the imports below load Ray and pybullet
     help_if_asked(sys.argv[1:], __doc__)
@@ -100,4 +100,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(checked(main, sys.argv[1:]))  # a ConfigError: exit 2 with one line, as every flow's command line
+    sys.exit(run_script(checked, main, sys.argv[1:]))  # a ConfigError: exit 2 with one line, as every flow's command line

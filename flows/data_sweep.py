@@ -33,7 +33,7 @@ import sys
 import time
 
 from conf import ConfigError
-from conf.cli import answer_early, checked, parse_cli
+from conf.cli import answer_early, checked, parse_cli, run_script
 
 answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load torch and Ray
 
@@ -72,4 +72,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_script(main, sys.argv[1:])

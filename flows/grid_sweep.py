@@ -16,7 +16,7 @@ added sigma computes only its cells, and a killed run picks up where it stopped.
 import sys
 import time
 
-from conf.cli import answer_early, checked, parse_cli
+from conf.cli import answer_early, checked, parse_cli, run_script
 
 answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load Ray
 
@@ -59,4 +59,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_script(main, sys.argv[1:])

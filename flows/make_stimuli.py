@@ -12,7 +12,7 @@ transfer3/4/5 (Experiment 4). A rerun reuses every finished shard; a killed run 
 import sys
 import time
 
-from conf.cli import answer_early, checked, parse_cli
+from conf.cli import answer_early, checked, parse_cli, run_script
 
 answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load Ray
 
@@ -33,4 +33,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_script(main, sys.argv[1:])

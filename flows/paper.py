@@ -13,7 +13,7 @@ embedded), also artifacts of the MLflow parent run (experiment 'paper').
 import sys
 import time
 
-from conf.cli import answer_early, checked, parse_cli
+from conf.cli import answer_early, checked, parse_cli, run_script
 
 answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load torch and Ray
 
@@ -50,4 +50,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_script(main, sys.argv[1:])

@@ -12,7 +12,7 @@ ipe_predictions.parquet).
 """
 import sys
 
-from conf.cli import answer_early
+from conf.cli import answer_early, run_script
 
 answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load torch and Ray
 
@@ -25,4 +25,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_script(main, sys.argv[1:])

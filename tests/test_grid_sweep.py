@@ -248,6 +248,32 @@ def test_a_killed_run_resumes_with_identical_results(first_run, tmp_path, ray_se
     assert sorted(ours, key=key) == sorted(theirs, key=key)
 
 
+def test_ctrl_c_ends_the_flow_with_one_line_and_its_run_killed(tmp_path, ray_session):
+    """Ctrl-C mid-run: one line, no traceback (Ray's, from inside ray.wait, was printed), exit 130, and
+    the MLflow run KILLED. (That a rerun goes on from the stored cells: the test above.)"""
+    args = [f"data_root={tmp_path}", *TINY, "grid.models=[ipe_perfect]",
+            f"ray.address={ray_session.get_runtime_context().gcs_address}"]
+    folders = [cells_of(tmp_path, config_from_argv(args), "ipe_perfect", scale) for scale in (1.0, 0.0)]
+    proc = subprocess.Popen([sys.executable, "flows/grid_sweep.py", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and not any(f.exists() and any(f.glob("cell-*.parquet")) for f in folders):
+            assert proc.poll() is None, "the flow ended before it could be interrupted"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        err = proc.communicate(timeout=120)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and err.rstrip().splitlines()[-1] == \
+        "interrupted (Ctrl-C): what had finished is stored; the same command goes on from there", err[-2000:]
+    client = MlflowClient(tracking_uri(config_from_argv(args)))
+    runs = client.search_runs([client.get_experiment_by_name("grid_sweep").experiment_id])
+    assert [r.info.status for r in runs if "mlflow.parentRunId" not in r.data.tags] == ["KILLED"]
+
+
 def _simulate_workers(raylet: int):
     """PIDs of this cluster's workers running a simulation task (children of our raylet only: other
     Ray instances on the machine are not ours to kill)."""
