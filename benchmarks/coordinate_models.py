@@ -23,13 +23,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from conf.config import PhysicsConf  # noqa: E402
 from ipe import physics as ph  # noqa: E402
 from ipe.seeding import rng_for  # noqa: E402
 from ipe.world import offset_sd_for, sample_tower  # noqa: E402
 from tasks.store import write_json  # noqa: E402
 from bench_physics import naive_once  # noqa: E402  (its naive run: fresh world, all 200 steps)
 
-SCALE = 461.0  # the calibrated force scale (conf's default)
+SCALE = float(PhysicsConf().force_scale)  # the calibrated force scale, conf's default
 SETTINGS = {"pybullet defaults": {}, "pyramid friction": dict(enableConeFriction=0),
             "no split impulse": dict(useSplitImpulse=0), "warm start 0": dict(warmStartingFactor=0.0),
             "restitution threshold 0": dict(restitutionVelocityThreshold=0.0)}

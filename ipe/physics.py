@@ -21,7 +21,9 @@ step).
 Maximal coordinates (Bullet's rigid bodies, the model of the paper's ODE) cost 1.6x less a step;
 they agree with pybullet's default multibodies unforced and under weak forces, but not run for run
 under forces that shove the tower around (the benchmark reports both; physics.maximal_coordinates
-chooses). Solver settings are Bullet's defaults: fewer iterations change outcomes.
+chooses). Solver settings are pybullet's defaults (at most 50 iterations a step, fewer once the
+residual is below 1e-7): fewer iterations, or a looser residual, change outcomes
+(benchmarks/solver_tolerance.py).
 
 Plain numpy in, numpy out: no Ray, MLflow or config imports (tasks/physics.py builds the params).
 """
