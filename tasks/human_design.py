@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from conf import Config, ConfigError
+from conf.config import RenderConf, WorldConf
 from ipe.camera import RESTRICTED_RULE, sample_camera
 from ipe.render import TowerRenderer, encode_png
 from ipe.seeding import rng_for
@@ -26,7 +27,8 @@ from ipe.world import visual_instability
 from tasks import store
 from tasks.human_protocol import CATCH_RULE, catch_plan, catch_tower, make_groups
 from tasks.preflight import read_sqlite
-from tasks.stimuli import camera_distribution, dataset_fingerprint, pixels_fingerprint, read_dataset
+from tasks.stimuli import (VIEW_ONLY_KEYS, camera_distribution, dataset_fingerprint, pixels_fingerprint,
+                           read_dataset)
 
 CATCH_SCHEMA = pa.schema([("scene_id", pa.string()), ("group", pa.int32()), ("n_blocks", pa.int8()),
                           ("block_x", pa.list_(pa.float64())), ("block_y", pa.list_(pa.float64())),
@@ -121,7 +123,13 @@ def design_digests(cfg: Config) -> tuple[str, str]:
 
 
 def catch_file(cfg: Config, design: Design) -> Path:
-    recipe = {"design": design.digest, "world": dataclasses.asdict(cfg.world), "render": dataclasses.asdict(cfg.render),
+    """The catch images' cache, named by what they read: the design, the block size and the stimulus
+    image's rendering. The keys they do not read (world.density and world.offset_sd4: catch towers are
+    built, not drawn; the fixed views' render keys) are given at their defaults, so that changing them
+    neither renders the catches again nor renames the defaults' file."""
+    world = {**dataclasses.asdict(cfg.world), "density": WorldConf.density, "offset_sd4": WorldConf.offset_sd4}
+    render = {**dataclasses.asdict(cfg.render), **{k: getattr(RenderConf, k) for k in VIEW_ONLY_KEYS}}
+    recipe = {"design": design.digest, "world": world, "render": render,
               "restricted_rule": RESTRICTED_RULE,  # an unstable catch is seen with the restricted camera
               "catch_rule": CATCH_RULE}
     digest = store.recipe_digest(recipe)

@@ -487,3 +487,19 @@ def test_a_locked_database_is_named_as_locked_not_as_someone_elses(tmp_path):
     finally:
         holder.execute("ROLLBACK")
         holder.close()
+
+
+def test_the_catch_images_are_named_by_what_they_read():
+    """Catch towers are built, not drawn, and seen in the stimulus image alone: world.density and the fixed
+    views' keys render no catch anew; the image's rendering and the design (here the test set's
+    world.offset_sd4, which its towers read) do; the defaults' file keeps the name b0c2b4f gave it."""
+    from tasks.human_design import catch_file, design_digests
+
+    def name(*args):
+        cfg = config_from_argv(["data_root=/tmp/unused", "human.datasets=[test]", *args])
+        return catch_file(cfg, Design((), (), (), {}, design_digests(cfg)[0])).name
+
+    assert name() == "catch-8619b79c9de47dce.parquet" and name("profile=paper") == "catch-9af477f8864dc367.parquet"
+    assert name("world.density=800") == name("render.view_size=64") == name("render.view_step_deg=30") == name()
+    assert len({name(), name("render.image_size=128"), name("render.walls=false"), name("world.offset_sd4=0.2"),
+                name("seed=3")}) == 5
