@@ -237,10 +237,20 @@ class Config:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    def digest(self, *sections: str) -> str:
+    def digest(self, *sections: str, unread: tuple = (), base: "Config | None" = None) -> str:
         """Short stable digest of the named sections; with none, the config digest: every setting but
-        EXECUTION_KEYS. It names the report folders and finds "the previous run of the same config"."""
+        EXECUTION_KEYS. It names the report folders and finds "the previous run of the same config".
+        unread: sections or section.key a flow does not read, given at base's values (its profile's
+        defaults), so that changing them neither renames its reports nor ends the comparison of reruns."""
         d = self.to_dict()
+        if unread:
+            b = base.to_dict()
+            for key in unread:
+                section, _, leaf = key.partition(".")
+                if leaf:
+                    d[section] = {**d[section], leaf: b[section][leaf]}
+                else:
+                    d[section] = b[section]
         if sections:
             part = {k: d[k] for k in sections}
         else:

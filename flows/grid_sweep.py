@@ -20,7 +20,7 @@ from conf.cli import answer_early, checked, parse_cli, run_script
 
 answer_early(__name__, __doc__)  # --help and a bad key: answered before the imports below load Ray
 
-from tasks.experiment1 import check_forces, run_experiment1  # noqa: E402
+from tasks.experiment1 import check_forces, config_digest, run_experiment1  # noqa: E402
 from tasks.flowrun import check_ipe_inputs  # noqa: E402
 from tasks.runtime import init_ray  # noqa: E402
 from tasks.tracking import flow_run, ui_lines  # noqa: E402
@@ -33,7 +33,7 @@ def main(argv=None):
     cfg = parse_cli(argv, __doc__, lambda c: (check_forces(c), check_ipe_inputs(c)))
     checked(init_ray, cfg.ray)  # an unreachable ray.address: exit 2 naming it
     t0 = time.perf_counter()
-    with flow_run(cfg, "grid_sweep") as run:
+    with flow_run(cfg, "grid_sweep", config_digest=config_digest(cfg)) as run:
         out = run_experiment1(cfg, run)
         previous = run.previous_run()
         # a previous run whose digest covers other things (before predictions were in it) is not compared

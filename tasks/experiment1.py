@@ -22,6 +22,16 @@ from tasks.tables import grid_markdown, heatmap_png, published_table1, published
 from tasks.tracking import FlowRun
 
 DATASET = "test"
+# What Experiment 1 does not read: the CNNs, the behavioural experiment's design (its response file,
+# human.responses, is read, and has a digest of its own), and the other datasets' sizes
+UNREAD = ("cnn", "human", "stimuli.datasets", "stimuli.n_train", "stimuli.n_boundary", "stimuli.n_transfer")
+
+
+def config_digest(cfg: Config) -> str:
+    """The config digest of Experiment 1 (grid_sweep's tag and report folder): UNREAD at the profile's
+    values, so the default profiles' digests are the plain config digest."""
+    from conf import load_config
+    return cfg.digest(unread=UNREAD, base=load_config(cfg.profile))
 
 
 def force_scales(cfg: Config) -> dict[str, float]:
@@ -103,7 +113,7 @@ def run_experiment1(cfg: Config, run: FlowRun, progress: bool = True) -> dict:
     results_digest = store.recipe_digest({
         "tables": ours, "vision": vision,
         "predictions": store.table_digest(predictions, ["model", "force_scale", "sigma", "phi", "scene_id"])})
-    folder = Path(cfg.data_root) / "reports" / "grid_sweep" / cfg.digest()
+    folder = Path(cfg.data_root) / "reports" / "grid_sweep" / config_digest(cfg)
     judged = _judged(human_path, stable) if human is not None else None
     if judged is not None:
         run.log_metrics({"human_scenes_judged": judged["scenes"], "human_responses": judged["responses"]})

@@ -137,8 +137,10 @@ class FlowRun:
     """The parent run of one flow invocation. Use as a context manager; it ends FINISHED or FAILED."""
 
     def __init__(self, cfg: Config, flow: str, tags: dict | None = None, params: dict | None = None,
-                 unread: tuple = ()):
+                 unread: tuple = (), config_digest: str | None = None):
         self.cfg, self.flow, self._extra_tags = cfg, flow, tags or {}
+        # config_digest: the flow's own (e.g. tasks.experiment1.config_digest, without what it does not read)
+        self._config_digest = config_digest or cfg.digest()
         # params: the flow's own options beside the config's keys; unread: config keys it refuses, left
         # out of the params so that a run does not show a value that played no part in it
         self._extra_params, self._unread = params or {}, set(unread)
@@ -172,7 +174,7 @@ class FlowRun:
             self.experiment_id = self.client.create_experiment(name, artifact_location=artifacts)
         else:
             self.experiment_id = exp.experiment_id
-        self.tags = {"flow": self.flow, "profile": cfg.profile, "config_digest": cfg.digest(),
+        self.tags = {"flow": self.flow, "profile": cfg.profile, "config_digest": self._config_digest,
                      "human_responses_digest": responses_digest(cfg),
                      "published_results_digest": _digest_or_none(published_path()),
                      "trigger": "scheduled" if cfg.tracking.scheduled else "manual", **code_version(),
@@ -271,5 +273,5 @@ class FlowRun:
 
 
 def flow_run(cfg: Config, flow: str, tags: dict | None = None, params: dict | None = None,
-             unread: tuple = ()) -> FlowRun:
-    return FlowRun(cfg, flow, tags, params, unread)
+             unread: tuple = (), config_digest: str | None = None) -> FlowRun:
+    return FlowRun(cfg, flow, tags, params, unread, config_digest)

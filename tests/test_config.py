@@ -149,6 +149,28 @@ def test_the_config_digest_leaves_out_where_and_how_a_run_executes(tmp_path, mon
     assert base.digest("physics") != base.digest("grid")  # named sections: just those
 
 
+@pytest.mark.parametrize("profile", ["laptop", "paper"])
+def test_experiment_1s_digest_leaves_out_what_it_does_not_read(profile):
+    """grid_sweep's tag and report folder: the CNNs' keys, the behavioural design and the other sets' sizes
+    change no Experiment 1 result, so they neither rename its reports nor end the comparison of its reruns;
+    each profile's defaults keep the plain config digest (the names they had)."""
+    from tasks.experiment1 import config_digest
+
+    def both(*args):
+        cfg = config_from_argv(["data_root=/tmp/unused", f"profile={profile}", *args])
+        return config_digest(cfg), cfg.digest()
+
+    default, plain = both()
+    assert default == plain
+    for arg in ("cnn.epochs=3", "cnn.sizes=[100]", "human.group_size=7", "human.datasets=[test]",
+                "stimuli.n_train=123", "stimuli.n_boundary=4", "stimuli.n_transfer=6", "stimuli.datasets=[test]"):
+        ours, whole = both(arg)
+        assert ours == default and whole != plain, arg
+    for arg in ("stimuli.n_test=10", "physics.n_runs=3", "grid.sigma=[0,0.1]", "vision.steps=4000", "seed=1",
+                "world.density=800", "render.image_size=128"):
+        assert both(arg)[0] != default, arg
+
+
 def test_a_relative_data_root_is_made_absolute_where_the_flow_starts(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert config_from_argv(["data_root=runs/a"]).data_root == str(tmp_path / "runs" / "a")

@@ -131,11 +131,12 @@ def test_same_config_again_reuses_every_stage(first_run, capsys):
     before = {p: p.stat().st_mtime_ns for p in files}
     _, previous = latest_parent(cfg)
     # as a scheduled run with other task sizes: where and how it runs is not what it computes
-    # (another vision chunking makes another vision folder, the same posterior: the physics is reused)
+    # (another vision chunking makes another vision folder, the same posterior: the physics is reused);
+    # and with keys Experiment 1 does not read (the CNNs', the behavioural design's)
     again = grid_sweep.main([f"data_root={root}", *TINY, "tracking.scheduled=true", "physics.scenes_per_task=5",
-                             "vision.scenes_per_task=2"])
+                             "vision.scenes_per_task=2", "cnn.epochs=2", "human.group_size=7"])
     assert {p: p.stat().st_mtime_ns for p in files} == before  # read from disk: a simulated cell is rewritten
-    assert again["results_digest"] == out["results_digest"]
+    assert again["results_digest"] == out["results_digest"] and again["folder"] == out["folder"]
     _, last = latest_parent(cfg)
     assert last.data.tags["trigger"] == "scheduled"
     assert last.data.tags["config_digest"] == previous.data.tags["config_digest"]
