@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from conf import Config, ConfigError
+from conf import Config, ConfigError, load_config
 from tasks import store
 from tasks.grid import MODEL_NAMES, cell_accuracy, human_correlation, run_grid
 from tasks.physics import GEOMETRY_COLUMNS, perfect_scenes
@@ -30,7 +30,6 @@ UNREAD = ("cnn", "human", "stimuli.datasets", "stimuli.n_train", "stimuli.n_boun
 def config_digest(cfg: Config) -> str:
     """The config digest of Experiment 1 (grid_sweep's tag and report folder): UNREAD at the profile's
     values, so the default profiles' digests are the plain config digest."""
-    from conf import load_config
     return cfg.digest(unread=UNREAD, base=load_config(cfg.profile))
 
 
