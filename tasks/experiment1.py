@@ -29,8 +29,10 @@ UNREAD = ("cnn", "human", "stimuli.datasets", "stimuli.n_train", "stimuli.n_boun
 
 def config_digest(cfg: Config) -> str:
     """The config digest of Experiment 1 (grid_sweep's tag and report folder): UNREAD at the profile's
-    values, so the default profiles' digests are the plain config digest."""
-    return cfg.digest(unread=UNREAD, base=load_config(cfg.profile))
+    values, so the default profiles' digests are the plain config digest; the vision's keys too when
+    grid.models leaves out the full IPE, the only model that reads them."""
+    unread = UNREAD if "ipe" in cfg.grid.models else (*UNREAD, "vision")
+    return cfg.digest(unread=unread, base=load_config(cfg.profile))
 
 
 def force_scales(cfg: Config) -> dict[str, float]:

@@ -169,6 +169,10 @@ def test_experiment_1s_digest_leaves_out_what_it_does_not_read(profile):
     for arg in ("stimuli.n_test=10", "physics.n_runs=3", "grid.sigma=[0,0.1]", "vision.steps=4000", "seed=1",
                 "world.density=800", "render.image_size=128"):
         assert both(arg)[0] != default, arg
+    # the perfect-perception IPE alone reads no vision key
+    perfect = both("grid.models=[ipe_perfect]")[0]
+    assert both("grid.models=[ipe_perfect]", "vision.steps=4000", "vision.pixel_sd=0.1")[0] == perfect
+    assert both("grid.models=[ipe_perfect]", "physics.n_runs=3")[0] != perfect
 
 
 def test_a_relative_data_root_is_made_absolute_where_the_flow_starts(tmp_path, monkeypatch):
