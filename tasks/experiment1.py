@@ -30,8 +30,10 @@ UNREAD = ("cnn", "human", "stimuli.datasets", "stimuli.n_train", "stimuli.n_boun
 def config_digest(cfg: Config) -> str:
     """The config digest of Experiment 1 (grid_sweep's tag and report folder): UNREAD at the profile's
     values, so the default profiles' digests are the plain config digest; the vision's keys too when
-    grid.models leaves out the full IPE, the only model that reads them."""
-    unread = UNREAD if "ipe" in cfg.grid.models else (*UNREAD, "vision")
+    grid.models leaves out the full IPE, the only model that reads them, and physics.force_scale when
+    grid.forces leaves out the calibrated reading."""
+    unread = (*UNREAD, *(() if "ipe" in cfg.grid.models else ("vision",)),
+              *(() if "calibrated" in cfg.grid.forces else ("physics.force_scale",)))
     return cfg.digest(unread=unread, base=load_config(cfg.profile))
 
 
@@ -152,12 +154,14 @@ def _scene_counts(grids: dict) -> str:
 def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, human_path,
                  vision: dict | None = None, judged: dict | None = None) -> dict[str, Path]:
     published = published_table1()
-    calibrated = cfg.physics.force_scale
+    readings = {"literal": "literal = phi in Newtons",
+                "calibrated": f"calibrated = phi x {cfg.physics.force_scale:g} N (physics.force_scale, fitted to "
+                              f"Table 1 only by flows/calibrate.py)"}
     all_rows = [{"model": m, "force": l, **r} for (m, l), rows in grids.items() for r in rows]
     md = [f"# Experiment 1: the IPE's sigma x phi grid ({cfg.profile} profile)", "",
           f"{_scene_counts(grids)}, {cfg.physics.n_runs} noisy simulations per scene and cell. "
-          f"Accuracy in %; each cell reads `ours (paper, ours - paper)`. Force: literal = phi in Newtons; "
-          f"calibrated = phi x {calibrated:g} N (physics.force_scale, fitted to Table 1 only by flows/calibrate.py)"
+          f"Accuracy in %; each cell reads `ours (paper, ours - paper)`. Force: "
+          + "; ".join(readings[label] for label in cfg.grid.forces)
           + (". The full IPE's force also scales with each posterior sample's number of blocks, x n/4 "
              "(physics.force_per_block; 4 blocks: x 1)." if cfg.physics.force_per_block else "."),
           ""]

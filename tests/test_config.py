@@ -173,6 +173,10 @@ def test_experiment_1s_digest_leaves_out_what_it_does_not_read(profile):
     perfect = both("grid.models=[ipe_perfect]")[0]
     assert both("grid.models=[ipe_perfect]", "vision.steps=4000", "vision.pixel_sd=0.1")[0] == perfect
     assert both("grid.models=[ipe_perfect]", "physics.n_runs=3")[0] != perfect
+    # the literal reading alone reads no physics.force_scale
+    literal = both("grid.forces=[literal]")[0]
+    assert both("grid.forces=[literal]", "physics.force_scale=50")[0] == literal
+    assert both("physics.force_scale=50")[0] != default
 
 
 def test_a_relative_data_root_is_made_absolute_where_the_flow_starts(tmp_path, monkeypatch):

@@ -323,6 +323,22 @@ def test_a_worker_killed_mid_task_is_retried_without_changing_results(first_run,
     assert killed.to_pylist() == clean.to_pylist()
 
 
+@pytest.mark.parametrize("forces, says", [("[literal]", []), ("[literal,calibrated]", ["phi x 350 N"])])
+def test_the_report_names_only_the_force_readings_it_ran(tmp_path, forces, says):
+    """A literal-only run reads no physics.force_scale (its config digest leaves it out), so its report
+    does not print one."""
+    from tasks.experiment1 import write_report
+    cfg = config_from_argv([f"data_root={tmp_path}", f"grid.forces={forces}", "physics.force_scale=350"])
+    rows = [{"sigma": s, "phi": p, "n": 4, "acc_all": 50.0, "acc_stable": 50.0, "acc_unstable": 50.0}
+            for s in cfg.grid.sigma for p in cfg.grid.phi]
+    grids = {("ipe_perfect", label): rows for label in cfg.grid.forces}
+    text = write_report(cfg, tmp_path / "r", grids, pa.table({"scene_id": ["a"]}), None)["table1_md"].read_text()
+    assert "literal = phi in Newtons" in text
+    assert ("physics.force_scale" in text) == bool(says)
+    for words in says:
+        assert words in text
+
+
 def test_the_heat_maps_labels_stay_clear_of_the_panel_beside_them():
     """Each panel's sigma label and ticks sit right of the panel before it (they overlapped it)."""
     import matplotlib.pyplot as plt
