@@ -100,4 +100,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(run_script(checked, main, sys.argv[1:]))  # a ConfigError: exit 2 with one line, as every flow's command line
+    sys.exit(run_script(checked, main, sys.argv[1:]))  # a ConfigError: exit 2 with one line, as every flow
