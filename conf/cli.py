@@ -66,6 +66,11 @@ def run_script(main: Callable, *args):
     try:
         return main(*args)
     except KeyboardInterrupt:
+        # Ray's core worker logs the tasks it drops as it shuts down ("Failed to push error to driver"):
+        # shut it down first, so that this line is the last (one interrupt in ~80 had such a line after it)
+        ray = sys.modules.get("ray")  # a flow that never imported Ray does not load it now
+        if ray is not None and ray.is_initialized():
+            ray.shutdown()
         print("interrupted (Ctrl-C): what had finished is stored; the same command goes on from there",
               file=sys.stderr)
         raise SystemExit(130) from None
