@@ -10,7 +10,6 @@ in DATA_ROOT/human/catch-<digest>.parquet (a few hundred images: seconds, in-pro
 """
 from __future__ import annotations
 
-import dataclasses
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +18,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from conf import Config, ConfigError
-from conf.config import RenderConf, WorldConf
 from ipe.camera import RESTRICTED_RULE, sample_camera
 from ipe.render import TowerRenderer, encode_png
 from ipe.seeding import rng_for
@@ -27,8 +25,8 @@ from ipe.world import visual_instability
 from tasks import store
 from tasks.human_protocol import CATCH_RULE, catch_plan, catch_tower, make_groups
 from tasks.preflight import read_sqlite
-from tasks.stimuli import (VIEW_ONLY_KEYS, camera_distribution, dataset_fingerprint, pixels_fingerprint,
-                           read_dataset)
+from tasks.stimuli import (camera_distribution, dataset_fingerprint, image_render, pixels_fingerprint, read_dataset,
+                           tower_world)
 
 CATCH_SCHEMA = pa.schema([("scene_id", pa.string()), ("group", pa.int32()), ("n_blocks", pa.int8()),
                           ("block_x", pa.list_(pa.float64())), ("block_y", pa.list_(pa.float64())),
@@ -127,9 +125,7 @@ def catch_file(cfg: Config, design: Design) -> Path:
     image's rendering. The keys they do not read (world.density and world.offset_sd4: catch towers are
     built, not drawn; the fixed views' render keys) are given at their defaults, so that changing them
     neither renders the catches again nor renames the defaults' file."""
-    world = {**dataclasses.asdict(cfg.world), "density": WorldConf.density, "offset_sd4": WorldConf.offset_sd4}
-    render = {**dataclasses.asdict(cfg.render), **{k: getattr(RenderConf, k) for k in VIEW_ONLY_KEYS}}
-    recipe = {"design": design.digest, "world": world, "render": render,
+    recipe = {"design": design.digest, "world": tower_world(cfg, offset_sd4=False), "render": image_render(cfg),
               "restricted_rule": RESTRICTED_RULE,  # an unstable catch is seen with the restricted camera
               "catch_rule": CATCH_RULE}
     digest = store.recipe_digest(recipe)

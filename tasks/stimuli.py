@@ -54,17 +54,20 @@ def dataset_dir(cfg: Config, name: str) -> Path:
     return Path(cfg.data_root) / "stimuli" / name
 
 
+def tower_world(cfg: Config, offset_sd4: bool) -> dict:
+    """The world's keys as a tower reads them: world.density (only the physics reads it) at its default,
+    and world.offset_sd4 too unless the tower is drawn with it."""
+    world = {**dataclasses.asdict(cfg.world), "density": WorldConf.density}
+    return world if offset_sd4 else {**world, "offset_sd4": WorldConf.offset_sd4}
+
+
 def towers_recipe(cfg: Config, spec: DatasetSpec) -> dict:
     """What a scene's tower and ground truth depend on (not how it is rendered: the camera has its own
     random stream); the number of scenes is left out, so a set can grow. The world's keys that the set's
     towers do not read are given at their defaults (so the folders, trainings and human designs of the
     defaults keep their names): world.density, which only the physics reads, and world.offset_sd4 where
     reads_offset_sd4 says no. Changing them refused the stimulus folders, and renamed every CNN training."""
-    world = dataclasses.asdict(cfg.world)
-    world["density"] = WorldConf.density
-    if not reads_offset_sd4(spec):
-        world["offset_sd4"] = WorldConf.offset_sd4
-    recipe = {"schema": SCHEMA_VERSION, "seed": cfg.seed, "world": world,
+    recipe = {"schema": SCHEMA_VERSION, "seed": cfg.seed, "world": tower_world(cfg, reads_offset_sd4(spec)),
               "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k != "n_scenes"}}
     if spec.kind == "boundary":  # how its critical offsets are drawn
         recipe["boundary_rule"] = BOUNDARY_RULE
@@ -77,13 +80,16 @@ def towers_recipe(cfg: Config, spec: DatasetSpec) -> dict:
 VIEW_ONLY_KEYS = ("view_size", "view_step_deg")
 
 
+def image_render(cfg: Config) -> dict:
+    """The render keys as a stimulus image reads them: VIEW_ONLY_KEYS at their defaults."""
+    return {**dataclasses.asdict(cfg.render), **{k: getattr(RenderConf, k) for k in VIEW_ONLY_KEYS}}
+
+
 def pixels_recipe(cfg: Config, spec: DatasetSpec, images_only: bool = False) -> dict:
     """What the pixels of a scene depend on: its tower and the rendering; of a set without fixed views
     (or with images_only, the stimulus image alone, what CNNs and people see) not the views' settings,
     which are then given at their defaults (so the folders and trainings of the defaults keep their names)."""
-    render = dataclasses.asdict(cfg.render)
-    if images_only or not spec.with_views:
-        render.update({k: getattr(RenderConf, k) for k in VIEW_ONLY_KEYS})
+    render = image_render(cfg) if images_only or not spec.with_views else dataclasses.asdict(cfg.render)
     recipe = {**towers_recipe(cfg, spec), "renderer": RENDERER_VERSION, "render": render}
     if spec.restricted_camera:
         recipe["restricted_rule"] = RESTRICTED_RULE
