@@ -151,6 +151,15 @@ def _scene_counts(grids: dict) -> str:
     return "test scenes: " + ", ".join(f"{k} {v}" for k, v in counts.items())
 
 
+def _per_block(cfg: Config) -> str:
+    """The sentence on physics.force_per_block, naming whose count of blocks each model run reads."""
+    if not cfg.physics.force_per_block:
+        return "."
+    whose = {"ipe": "each posterior sample's for the full IPE", "ipe_perfect": "the true tower's for the perfect IPE"}
+    return (". The force also scales with the number of blocks a run starts from, x n/4 ("
+            + "; ".join(whose[m] for m in cfg.grid.models) + "; physics.force_per_block; 4 blocks: x 1).")
+
+
 def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, human_path,
                  vision: dict | None = None, judged: dict | None = None) -> dict[str, Path]:
     published = published_table1()
@@ -161,10 +170,7 @@ def write_report(cfg: Config, folder: Path, grids: dict, predictions: pa.Table, 
     md = [f"# Experiment 1: the IPE's sigma x phi grid ({cfg.profile} profile)", "",
           f"{_scene_counts(grids)}, {cfg.physics.n_runs} noisy simulations per scene and cell. "
           f"Accuracy in %; each cell reads `ours (paper, ours - paper)`. Force: "
-          + "; ".join(readings[label] for label in cfg.grid.forces)
-          + (". The full IPE's force also scales with each posterior sample's number of blocks, x n/4 "
-             "(physics.force_per_block; 4 blocks: x 1)." if cfg.physics.force_per_block else "."),
-          ""]
+          + "; ".join(readings[label] for label in cfg.grid.forces) + _per_block(cfg), ""]
     if vision:
         md += [f"Bayesian vision on these {vision['scenes']} scenes: number of blocks right in "
                f"{100 * vision['n_blocks_right']:.1f}%; horizontal error of each block's posterior mean: median "

@@ -339,6 +339,23 @@ def test_the_report_names_only_the_force_readings_it_ran(tmp_path, forces, says)
         assert words in text
 
 
+@pytest.mark.parametrize("models", ["[ipe_perfect]", "[ipe,ipe_perfect]"])
+def test_the_reports_force_per_block_sentence_names_only_the_models_it_ran(tmp_path, models):
+    """Whose count of blocks scales the force: the full IPE's posterior samples only when it ran."""
+    from tasks.experiment1 import write_report
+    cfg = config_from_argv([f"data_root={tmp_path}", f"grid.models={models}", "grid.forces=[literal]"])
+    rows = [{"sigma": s, "phi": p, "n": 4, "acc_all": 50.0, "acc_stable": 50.0, "acc_unstable": 50.0}
+            for s in cfg.grid.sigma for p in cfg.grid.phi]
+    grids = {(m, "literal"): rows for m in cfg.grid.models}
+    text = write_report(cfg, tmp_path / "r", grids, pa.table({"scene_id": ["a"]}), None)["table1_md"].read_text()
+    assert "the true tower's for the perfect IPE" in text
+    assert ("posterior sample" in text) == ("ipe," in models)
+    off = config_from_argv([f"data_root={tmp_path}", f"grid.models={models}", "grid.forces=[literal]",
+                            "physics.force_per_block=false"])
+    text = write_report(off, tmp_path / "r2", grids, pa.table({"scene_id": ["a"]}), None)["table1_md"].read_text()
+    assert "x n/4" not in text
+
+
 def test_the_heat_maps_labels_stay_clear_of_the_panel_beside_them():
     """Each panel's sigma label and ticks sit right of the panel before it (they overlapped it)."""
     import matplotlib.pyplot as plt
