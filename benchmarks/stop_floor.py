@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import sys
 import time
 from pathlib import Path
@@ -44,7 +43,7 @@ from tasks.store import write_json  # noqa: E402
 from bench_physics import SIGMAS, default_scale, naive_once  # noqa: E402
 
 RULES = ("shipped", "fall_only")
-PACKED = (1, 5, 20)  # towers a world; 1 is each tower alone
+PACKED = (5, 20)  # towers in one world, each against the same towers alone
 SPACING = 50.0  # m between packed towers: far more than a 4-block tower's blocks scatter in 2 s
 
 
@@ -93,14 +92,10 @@ def _stepping_us(towers, p: ph.PhysicsParams) -> float:
     """Stepping time a tower and step, these towers together in one fresh world, all 200 steps, unforced."""
     world = ph._World()
     world.reset(p)
-    c, shape = world.client, world.cube(p.block_size)
-    mass, f, r = p.density * p.block_size ** 3, math.sqrt(p.friction), math.sqrt(p.restitution)
-    for j, (bx, by) in enumerate(towers):
-        at = ph.start_positions(bx, by, p.block_size) + (SPACING * (j % 5), SPACING * (j // 5), 0.0)
-        for xyz in at:
-            b = pb.createMultiBody(mass, shape, basePosition=xyz.tolist(),
-                                   useMaximalCoordinates=p.maximal_coordinates, physicsClientId=c)
-            pb.changeDynamics(b, -1, lateralFriction=f, restitution=r, physicsClientId=c)
+    c = world.client
+    grid = [(SPACING * (j % 5), SPACING * (j // 5), 0.0) for j in range(len(towers))]
+    world.place(np.concatenate([ph.start_positions(bx, by, p.block_size) + at
+                                for (bx, by), at in zip(towers, grid)]), p)  # ipe/physics.py's own bodies
     t = time.perf_counter()
     for _ in range(p.n_steps):
         pb.stepSimulation(physicsClientId=c)
@@ -185,7 +180,7 @@ def main(argv=None):
             **{f"{rule}_steps": mean(m, f"{rule}_steps") for rule in RULES},
             **{f"{rule}_same_graded": mean(m, f"{rule}_same_graded") for rule in RULES},
             "stepping_full_ms": mean(m, "stepping_full_ms")} for m in models}}
-    out["packed"] = {m: {str(k): packed(towers, p, k) for k in PACKED[1:]} for m, p in models.items()}
+    out["packed"] = {m: {str(k): packed(towers, p, k) for k in PACKED} for m, p in models.items()}
     out["wall_s"] = time.perf_counter() - t_start
     s = out["summary"]
     print(f"Mean over settings: naive {naive:.2f} ms a simulation.")

@@ -323,16 +323,21 @@ def test_a_worker_killed_mid_task_is_retried_without_changing_results(first_run,
     assert killed.to_pylist() == clean.to_pylist()
 
 
+def _report_text(cfg, folder, models) -> str:
+    """grid_sweep's table1.md, from write_report itself, for grids of placeholder cells of these models."""
+    from tasks.experiment1 import write_report
+    rows = [{"sigma": s, "phi": p, "n": 4, "acc_all": 50.0, "acc_stable": 50.0, "acc_unstable": 50.0}
+            for s in cfg.grid.sigma for p in cfg.grid.phi]
+    grids = {(m, label): rows for m in models for label in cfg.grid.forces}
+    return write_report(cfg, folder, grids, pa.table({"scene_id": ["a"]}), None)["table1_md"].read_text()
+
+
 @pytest.mark.parametrize("forces, says", [("[literal]", []), ("[literal,calibrated]", ["phi x 350 N"])])
 def test_the_report_names_only_the_force_readings_it_ran(tmp_path, forces, says):
     """A literal-only run reads no physics.force_scale (its config digest leaves it out), so its report
     does not print one."""
-    from tasks.experiment1 import write_report
     cfg = config_from_argv([f"data_root={tmp_path}", f"grid.forces={forces}", "physics.force_scale=350"])
-    rows = [{"sigma": s, "phi": p, "n": 4, "acc_all": 50.0, "acc_stable": 50.0, "acc_unstable": 50.0}
-            for s in cfg.grid.sigma for p in cfg.grid.phi]
-    grids = {("ipe_perfect", label): rows for label in cfg.grid.forces}
-    text = write_report(cfg, tmp_path / "r", grids, pa.table({"scene_id": ["a"]}), None)["table1_md"].read_text()
+    text = _report_text(cfg, tmp_path / "r", ["ipe_perfect"])
     assert "literal = phi in Newtons" in text
     assert ("physics.force_scale" in text) == bool(says)
     for words in says:
@@ -342,17 +347,13 @@ def test_the_report_names_only_the_force_readings_it_ran(tmp_path, forces, says)
 @pytest.mark.parametrize("models", ["[ipe_perfect]", "[ipe,ipe_perfect]"])
 def test_the_reports_force_per_block_sentence_names_only_the_models_it_ran(tmp_path, models):
     """Whose count of blocks scales the force: the full IPE's posterior samples only when it ran."""
-    from tasks.experiment1 import write_report
     cfg = config_from_argv([f"data_root={tmp_path}", f"grid.models={models}", "grid.forces=[literal]"])
-    rows = [{"sigma": s, "phi": p, "n": 4, "acc_all": 50.0, "acc_stable": 50.0, "acc_unstable": 50.0}
-            for s in cfg.grid.sigma for p in cfg.grid.phi]
-    grids = {(m, "literal"): rows for m in cfg.grid.models}
-    text = write_report(cfg, tmp_path / "r", grids, pa.table({"scene_id": ["a"]}), None)["table1_md"].read_text()
+    text = _report_text(cfg, tmp_path / "r", cfg.grid.models)
     assert "the true tower's for the perfect IPE" in text
     assert ("posterior sample" in text) == ("ipe," in models)
     off = config_from_argv([f"data_root={tmp_path}", f"grid.models={models}", "grid.forces=[literal]",
                             "physics.force_per_block=false"])
-    text = write_report(off, tmp_path / "r2", grids, pa.table({"scene_id": ["a"]}), None)["table1_md"].read_text()
+    text = _report_text(off, tmp_path / "r2", off.grid.models)
     assert "x n/4" not in text
 
 
