@@ -143,6 +143,23 @@ def resume_problem(folder: Path) -> str | None:
     return f"its checkpoint {gone[0]} is gone" if gone else None
 
 
+# Two per-training helpers a local sweep has no use for, each an extra Python process costing seconds of
+# CPU per training on a small machine: the cloud-preemption watcher and the Prometheus metrics callbacks.
+# And the controller's poll of its workers every 0.5 s, not 2: it waits out an interval at each step of a
+# training's start and end, ~3.5 s a training (a trivial fit took 16 s, 12.7 s with it; tests/test_cnn.py
+# with test_paper.py 266 -> 208 s). A poll that outlasts it is carried over, not failed: Ray marks a
+# worker dead only once its health check has hung for RAY_TRAIN_WORKER_HEALTH_CHECK_TIMEOUT_S (600 s).
+RAY_TRAIN_ENV = {"RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0", "RAY_TRAIN_METRICS_ENABLED": "0",
+                 "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.5"}
+
+
+def ray_train_defaults():
+    """Set RAY_TRAIN_ENV in the driver where the user has not set them (a user's value wins). Ray Train
+    reads the metrics switch in the driver and passes the other two on to its controller."""
+    for var, value in RAY_TRAIN_ENV.items():
+        os.environ.setdefault(var, value)
+
+
 def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -> dict:
     """Fit (or resume) one training with a TorchTrainer; returns its record (without MLflow)."""
     spec = train_spec(cfg, t)
@@ -156,11 +173,7 @@ def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -
               "weights": str(Path(cfg.cnn.pretrained_weights).resolve()) if cfg.cnn.pretrained_weights else "",
               "stop_after": stop_after, "checkpoint_steps": cfg.cnn.checkpoint_steps}
     name = f"{t.key}-{train_digest(cfg, t, spec, gpu)}"
-    # Two per-training helpers a local sweep has no use for, each an extra Python process costing seconds of
-    # CPU per training on a small machine: the cloud-preemption watcher and the Prometheus metrics
-    # callbacks. Set in the driver (Ray Train propagates the first to its controller); a user's value wins.
-    for var in ("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", "RAY_TRAIN_METRICS_ENABLED"):
-        os.environ.setdefault(var, "0")
+    ray_train_defaults()
     folder = cnn_dir(cfg) / "ray" / name
     why = resume_problem(folder)
     if why:  # start again: the same numbers as a resumed training, only later

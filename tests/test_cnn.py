@@ -1,5 +1,6 @@
 """CNNs end to end on real stimuli: networks, streaming data, exact resume, Ray Train sweep with MLflow."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -335,6 +336,23 @@ def test_a_training_records_the_kernels_of_every_worker():
             p.kill()
     assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
     assert [o[0].strip() for o in outs] == ["cpu:AVX2 AMD EPYC | cpu:AVX512 Intel Xeon"] * 2
+
+
+def test_ray_train_settings_are_ones_ray_train_reads_and_a_users_value_wins(monkeypatch):
+    """The trainings' Ray Train settings (a 0.5 s controller poll, no preemption watcher, no metrics) are
+    environment variables: a name Ray Train no longer reads would be ignored silently, so check each
+    against Ray Train's own constants, and that the controller's two are passed on to it."""
+    from ray.train.v2._internal import constants as rtc
+    from tasks.cnn_train import RAY_TRAIN_ENV, ray_train_defaults
+    assert set(RAY_TRAIN_ENV) == {rtc.HEALTH_CHECK_INTERVAL_S_ENV_VAR, rtc.ENABLE_PREEMPTION_WATCHER_ENV_VAR,
+                                  rtc.METRICS_ENABLED_ENV_VAR}
+    assert {rtc.HEALTH_CHECK_INTERVAL_S_ENV_VAR, rtc.ENABLE_PREEMPTION_WATCHER_ENV_VAR} <= set(rtc.ENV_VARS_TO_PROPAGATE)
+    for var in RAY_TRAIN_ENV:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv(rtc.HEALTH_CHECK_INTERVAL_S_ENV_VAR, "3")
+    ray_train_defaults()
+    assert os.environ[rtc.HEALTH_CHECK_INTERVAL_S_ENV_VAR] == "3"
+    assert os.environ[rtc.METRICS_ENABLED_ENV_VAR] == "0" == os.environ[rtc.ENABLE_PREEMPTION_WATCHER_ENV_VAR]
 
 
 # ------------------------------------------------------------------ the sweep flow
