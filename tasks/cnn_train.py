@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ from cnn.evaluate import predict
 from cnn.networks import read_weights
 from cnn.train import TrainSpec, new_model, new_optimizer, restore, state, train_epoch, unwrap
 from conf import Config
+from tasks import store
 from tasks.cnn_plan import EVAL_SETS, Trial, cnn_dir, train_digest, train_spec, trial_digest
 from tasks.runtime import cpu_model
 from tasks.stimuli import dataset_files
@@ -73,7 +75,8 @@ def train_loop(config: dict):
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     spec = TrainSpec(**{**config["spec"], "seed_parts": tuple(config["spec"]["seed_parts"])})
     device = ray.train.torch.get_device() if config["use_gpu"] else torch.device("cpu")
-    pretrained = read_weights(config["weights"]) if spec.network == "alexnet_pretrained" else None
+    pretrained = worker_weights(config["weights"], config["weights_digest"]) \
+        if spec.network == "alexnet_pretrained" else None
     model = new_model(spec, pretrained).to(device)  # before the optimizer: its restored state follows the weights
     opt = new_optimizer(spec, model)
     first, step, history = 0, 0, []
@@ -109,6 +112,19 @@ def train_loop(config: dict):
                     evaluate_into(unwrap(model), config["eval_files"], spec.image_size, device, Path(d))
                 checkpoint = ray.train.Checkpoint.from_directory(d)
             ray.train.report({**history[-1], "finished": epoch == spec.epochs - 1}, checkpoint=checkpoint)
+
+
+def worker_weights(path: str, digest: str) -> dict:
+    """The pretrained weights as this worker's node reads them. The driver checked its own copy, but on a
+    cluster every node reads the path itself: a file missing there, or not the driver's, is named as that
+    (read_weights would call a missing file unreadable, and another file would be trained from silently)."""
+    where = f"cnn.pretrained_weights: {path} on node {socket.gethostname()}"
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{where}: no such file; put it on storage every node reads")
+    if store.file_digest(path) != digest:
+        raise ValueError(f"{where}: not the driver's file (digest {store.file_digest(path)}, the driver's "
+                         f"{digest}); put one copy on storage every node reads")
+    return read_weights(path)
 
 
 def evaluate_into(model, eval_files: dict, image_size: int, device, folder: Path):
@@ -171,6 +187,7 @@ def fit_trial(cfg: Config, t: Trial, gpu: bool, stop_after: int | None = None) -
               "eval_files": {n: [str(p.resolve()) for p in dataset_files(cfg, n)] for n in EVAL_SETS},
               "cache_mb": cfg.cnn.cache_mb, "threads": cfg.cnn.cpus_per_worker, "use_gpu": gpu,
               "weights": str(Path(cfg.cnn.pretrained_weights).resolve()) if cfg.cnn.pretrained_weights else "",
+              "weights_digest": store.file_digest(cfg.cnn.pretrained_weights) if cfg.cnn.pretrained_weights else "",
               "stop_after": stop_after, "checkpoint_steps": cfg.cnn.checkpoint_steps}
     name = f"{t.key}-{train_digest(cfg, t, spec, gpu)}"
     ray_train_defaults()

@@ -125,6 +125,24 @@ def test_pretrained_alexnet_fine_tunes_from_the_file_on_ray_train(data_root, tmp
     assert tcnn.train_digest(same, t, tcnn.train_spec(same, t), gpu=False) != digest  # replaced: a new training
 
 
+def test_a_worker_names_a_weights_file_missing_on_its_node_or_not_the_drivers(tmp_path):
+    """On a cluster each node reads cnn.pretrained_weights itself: the worker's check names a file missing
+    there as missing (not as unreadable) and refuses one that is not the driver's (by content)."""
+    import socket
+    from tasks.cnn_train import worker_weights
+    from tasks.store import file_digest
+    drivers, other = tmp_path / "driver.pth", tmp_path / "other.pth"
+    torch.save({"w": torch.zeros(3)}, drivers)
+    torch.save({"w": torch.ones(3)}, other)
+    digest = file_digest(drivers)
+    assert torch.equal(worker_weights(str(drivers), digest)["w"], torch.zeros(3))
+    with pytest.raises(FileNotFoundError, match=rf"cnn.pretrained_weights: .*gone.pth on node "
+                                                rf"{socket.gethostname()}: no such file; put it on storage every node"):
+        worker_weights(str(tmp_path / "gone.pth"), digest)
+    with pytest.raises(ValueError, match=rf"other.pth on node .*: not the driver's file .*the driver's {digest}"):
+        worker_weights(str(other), digest)
+
+
 def test_config_errors_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match=r"cnn.sizes\[1\]"):
         tcnn.sizes(cfg_for(tmp_path, "cnn.sizes=[100,5000]"))
