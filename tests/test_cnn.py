@@ -365,8 +365,9 @@ def test_ray_train_settings_are_ones_ray_train_reads_and_a_users_value_wins(monk
     assert set(RAY_TRAIN_ENV) == {rtc.HEALTH_CHECK_INTERVAL_S_ENV_VAR, rtc.ENABLE_PREEMPTION_WATCHER_ENV_VAR,
                                   rtc.METRICS_ENABLED_ENV_VAR}
     assert {rtc.HEALTH_CHECK_INTERVAL_S_ENV_VAR, rtc.ENABLE_PREEMPTION_WATCHER_ENV_VAR} <= set(rtc.ENV_VARS_TO_PROPAGATE)
-    for var in RAY_TRAIN_ENV:
-        monkeypatch.delenv(var, raising=False)
+    for var in RAY_TRAIN_ENV:  # set, then removed: so monkeypatch puts back what was there before, if anything
+        monkeypatch.setenv(var, "unset")
+        monkeypatch.delenv(var)
     monkeypatch.setenv(rtc.HEALTH_CHECK_INTERVAL_S_ENV_VAR, "3")
     ray_train_defaults()
     assert os.environ[rtc.HEALTH_CHECK_INTERVAL_S_ENV_VAR] == "3"
