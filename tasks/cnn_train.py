@@ -121,9 +121,10 @@ def worker_weights(path: str, digest: str) -> dict:
     where = f"cnn.pretrained_weights: {path} on node {socket.gethostname()}"
     if not Path(path).is_file():
         raise FileNotFoundError(f"{where}: no such file; put it on storage every node reads")
-    if store.file_digest(path) != digest:
-        raise ValueError(f"{where}: not the driver's file (digest {store.file_digest(path)}, the driver's "
-                         f"{digest}); put one copy on storage every node reads")
+    here = store.file_digest(path)
+    if here != digest:
+        raise ValueError(f"{where}: not the driver's file (digest {here}, the driver's {digest}); put one copy "
+                         "on storage every node reads")
     return read_weights(path)
 
 
